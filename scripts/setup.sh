@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Set up sufleca on a fresh Debian machine: system libraries for headless rendering, a virtual
+# environment in .venv with the CPU build of torch, and the package (editable).
+# Usage: scripts/setup.sh [dev]   ("dev" adds the test and benchmark extras)
+# Idempotent: a second run with unchanged pyproject.toml only checks and returns.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extra="${1:-}"
+PY="${PYTHON:-python3}"
+
+# Debian packages for EGL/OSMesa rendering on the CPU (llvmpipe); installed only when missing.
+debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2)
+missing=()
+for d in "${debs[@]}"; do dpkg -s "$d" >/dev/null 2>&1 || missing+=("$d"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing Debian packages: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+stamp=".venv/.setup-stamp-${extra:-base}"
+want="$(sha256sum pyproject.toml | cut -c1-16)"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "import sufleca" 2>/dev/null; then
+  exit 0
+fi
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+# The CPU build of torch first, so that nothing later pulls a CUDA build (DESIGN.md §4).
+.venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q torch==2.13.0
+if [ "$extra" = "dev" ]; then
+  .venv/bin/python -m pip install -q -e ".[dev]"
+else
+  .venv/bin/python -m pip install -q -e .
+fi
+echo "$want" > "$stamp"
+echo "setup: done (.venv${extra:+, extras: $extra})"

@@ -1,0 +1,268 @@
+"""Frozen, validated configurations with the paper's defaults (METHOD.md §4–§5).
+
+Every stage of the pipeline reads one of these dataclasses. ``from_dict`` builds a config from a
+plain mapping (YAML, JSON) and rejects unknown keys with a message naming the key and the valid
+ones; nested configs are built recursively. ``to_dict`` and ``config_hash`` give a stable,
+JSON-serialisable form and a short hash of it (used to key caches and exported predictions).
+
+An ablation is a config change: e.g. ``AlignerConfig.from_dict({"matcher": {"method": "nn"},
+"filter": {"enabled": False}})``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from typing import Any, Mapping, TypeVar
+
+from .errors import ConfigError
+
+T = TypeVar("T", bound="ConfigBase")
+
+
+def _check(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
+    if not cond:
+        raise ConfigError(f"{cls}.{field}={value!r}: {what}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigBase:
+    """Base for all configs: ``from_dict`` / ``to_dict`` / ``config_hash``."""
+
+    @classmethod
+    def from_dict(cls: type[T], data: Mapping[str, Any] | None = None, **overrides: Any) -> T:
+        """Build from a mapping; unknown keys raise ``ConfigError`` naming the valid ones."""
+        merged: dict[str, Any] = dict(data or {})
+        merged.update(overrides)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(merged) - set(fields))
+        if unknown:
+            raise ConfigError(
+                f"{cls.__name__}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                f"valid keys: {', '.join(sorted(fields))}"
+            )
+        kwargs: dict[str, Any] = {}
+        for name, value in merged.items():
+            default = fields[name].default
+            factory = fields[name].default_factory  # type: ignore[misc]
+            proto = default if default is not dataclasses.MISSING else (
+                factory() if factory is not dataclasses.MISSING else None)
+            if isinstance(proto, ConfigBase) and isinstance(value, Mapping):
+                value = type(proto).from_dict(value)
+            elif isinstance(proto, tuple) and isinstance(value, list):
+                value = tuple(value)
+            kwargs[name] = value
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:  # wrong types that __post_init__ did not catch
+            raise ConfigError(f"{cls.__name__}: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (nested configs become dicts, tuples lists)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, ConfigBase):
+                v = v.to_dict()
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    def config_hash(self) -> str:
+        """Stable 16-hex-digit hash of ``to_dict()``."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def replace(self: T, **changes: Any) -> T:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftConfig(ConfigBase):
+    """METHOD §5.1: lifting masked depth and cleaning it."""
+
+    max_depth: float = 5.0  # metres; valid depth is 0 < z <= max_depth
+    iqr_k: float = 1.5  # keep depths in [Q1 - k IQR, Q3 + k IQR]
+    voxel_grid: int = 32  # voxels per axis over the bounding box
+    voxel_min_points: int = 2  # drop points in voxels holding fewer than this
+    min_mask_pixels: int = 500  # fewer -> status "insufficient_observation"
+    min_points: int = 20  # fewer cleaned points -> "insufficient_observation"
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.max_depth > 0, n, "max_depth", self.max_depth, "must be > 0")
+        _check(self.iqr_k >= 0, n, "iqr_k", self.iqr_k, "must be >= 0")
+        _check(self.voxel_grid >= 1, n, "voxel_grid", self.voxel_grid, "must be >= 1")
+        _check(self.voxel_min_points >= 1, n, "voxel_min_points", self.voxel_min_points, "must be >= 1")
+        _check(self.min_mask_pixels >= 0, n, "min_mask_pixels", self.min_mask_pixels, "must be >= 0")
+        _check(self.min_points >= 1, n, "min_points", self.min_points, "must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig(ConfigBase):
+    """METHOD §5.3–5.4: farthest point sampling of the target points."""
+
+    n_target: int = 1024  # FPS target points used for matching
+    n_select: int = 512  # FPS target points used for render selection
+    seed: int = 0  # picks the FPS start point
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.n_target >= 1, n, "n_target", self.n_target, "must be >= 1")
+        _check(self.n_select >= 1, n, "n_select", self.n_select, "must be >= 1")
+
+
+MATCHERS = ("nn", "mutual_nn", "mutual_knn")
+
+
+@dataclasses.dataclass(frozen=True)
+class MatcherConfig(ConfigBase):
+    """METHOD §5.5 and supplement C: descriptor matching."""
+
+    method: str = "mutual_knn"  # one of MATCHERS
+    k: int = 12  # mutual k-NN neighbourhood
+    max_matches: int = 256  # M: cap by FPS over the source 3D points
+    min_matches: int = 7  # fewer -> status "too_few_matches"
+    nn_max_points: int = 8192  # NN baseline: subsample each side to at most this
+    nn_min_cosine: float = 0.5  # NN baseline: cosine floor
+    nn_max_matches: int = 512  # NN baseline: cap by 3D FPS
+    block_size: int = 2048  # rows per similarity block (bounded memory)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.method in MATCHERS, n, "method", self.method, f"must be one of {MATCHERS}")
+        _check(self.k >= 1, n, "k", self.k, "must be >= 1")
+        _check(self.max_matches >= 1, n, "max_matches", self.max_matches, "must be >= 1")
+        _check(self.min_matches >= 1, n, "min_matches", self.min_matches, "must be >= 1")
+        _check(-1 <= self.nn_min_cosine <= 1, n, "nn_min_cosine", self.nn_min_cosine, "must be in [-1, 1]")
+        _check(self.block_size >= 1, n, "block_size", self.block_size, "must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterConfig(ConfigBase):
+    """METHOD §5.6–5.9: scale mode, consensus graph, bounded maximum clique, gate."""
+
+    enabled: bool = True
+    n_bins: int = 60  # histogram bins of the pairwise log-scale ratio
+    beta: float = 0.25  # consensus tolerance
+    clique_budget: int = 20000  # branch-and-bound expansions
+    delta: float = 0.40  # gate: minimum fraction of the clique adjacent to a match
+    min_gated: int = 7  # apply the gate only when at least this many survive
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.n_bins >= 1, n, "n_bins", self.n_bins, "must be >= 1")
+        _check(self.beta > 0, n, "beta", self.beta, "must be > 0")
+        _check(self.clique_budget >= 1, n, "clique_budget", self.clique_budget, "must be >= 1")
+        _check(0 <= self.delta <= 1, n, "delta", self.delta, "must be in [0, 1]")
+        _check(self.min_gated >= 1, n, "min_gated", self.min_gated, "must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacConfig(ConfigBase):
+    """METHOD §5.10: robust 9D fit with a final weighted refit."""
+
+    sample_size: int = 4  # minimal sample (>= 4; the release uses 7)
+    sampling: str = "prosac"  # "prosac" (ordered by match weight) or "uniform"
+    scoring: str = "msac"  # "msac" or "magsac"
+    min_iterations: int = 500
+    max_iterations: int = 300_000
+    confidence: float = 0.999
+    threshold_ratio: float = 0.30  # inlier threshold = max(ratio * r_pct, threshold_min)
+    threshold_percentile: float = 96.0  # r_pct: this percentile of target distances to their median
+    threshold_min: float = 0.08  # metres
+    min_scale: float = 0.05
+    max_scale: float = 5.0
+    max_aspect: float = 2.0  # reject hypotheses with max(s)/min(s) >= this
+    refit: bool = True  # iterate the weighted anisotropic Procrustes on the inliers
+    use_weights: bool = True  # weight the refit by the match similarities
+    batch_size: int = 256  # hypotheses evaluated per vectorised batch
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.sample_size >= 4, n, "sample_size", self.sample_size, "must be >= 4")
+        _check(self.sampling in ("prosac", "uniform"), n, "sampling", self.sampling,
+               "must be 'prosac' or 'uniform'")
+        _check(self.scoring in ("msac", "magsac"), n, "scoring", self.scoring, "must be 'msac' or 'magsac'")
+        _check(1 <= self.min_iterations <= self.max_iterations, n, "min_iterations", self.min_iterations,
+               "must be in [1, max_iterations]")
+        _check(0 < self.confidence < 1, n, "confidence", self.confidence, "must be in (0, 1)")
+        _check(self.threshold_ratio >= 0, n, "threshold_ratio", self.threshold_ratio, "must be >= 0")
+        _check(0 < self.threshold_percentile <= 100, n, "threshold_percentile", self.threshold_percentile,
+               "must be in (0, 100]")
+        _check(self.threshold_min > 0, n, "threshold_min", self.threshold_min, "must be > 0")
+        _check(0 < self.min_scale < self.max_scale, n, "min_scale", self.min_scale,
+               "must be in (0, max_scale)")
+        _check(self.max_aspect > 1, n, "max_aspect", self.max_aspect, "must be > 1")
+        _check(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
+
+
+# METHOD §4: the six fixed views (degrees).
+VIEW_AZIMUTHS_DEG = (18.0, 82.0, 146.0, 211.0, 287.0, 332.0)
+VIEW_POLARS_DEG = (58.0, 63.0, 56.0, 61.0, 54.0, 60.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewsConfig(ConfigBase):
+    """METHOD §4: the render views of a CAD (azimuth / polar angle from the up axis)."""
+
+    azimuths_deg: tuple[float, ...] = VIEW_AZIMUTHS_DEG
+    polars_deg: tuple[float, ...] = VIEW_POLARS_DEG
+    radius_factor: float = 1.75  # r = radius_factor * largest_extent + radius_offset
+    radius_offset: float = 0.04
+    size: int = 448  # square render, pixels
+    fov_y_deg: float = 42.5
+    near: float = 0.1
+    far: float = 5.0
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(len(self.azimuths_deg) == len(self.polars_deg) and len(self.azimuths_deg) >= 1, n,
+               "azimuths_deg", self.azimuths_deg, "needs as many entries as polars_deg (>= 1)")
+        _check(self.radius_factor > 0, n, "radius_factor", self.radius_factor, "must be > 0")
+        _check(self.size >= 8, n, "size", self.size, "must be >= 8")
+        _check(0 < self.fov_y_deg < 180, n, "fov_y_deg", self.fov_y_deg, "must be in (0, 180)")
+        _check(0 < self.near < self.far, n, "near", self.near, "must be in (0, far)")
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolConfig(ConfigBase):
+    """METHOD §4: what a render pool stores per view."""
+
+    views: ViewsConfig = dataclasses.field(default_factory=ViewsConfig)
+    n_select_points: int = 512  # FPS points whose descriptors serve render selection
+    n_match_points: int = 2048  # FPS points (3D CAD coordinates + descriptors) for matching
+    background_seed: int = 0  # random background colour per view, from this seed
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.n_select_points >= 1, n, "n_select_points", self.n_select_points, "must be >= 1")
+        _check(self.n_match_points >= 1, n, "n_match_points", self.n_match_points, "must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignerConfig(ConfigBase):
+    """The whole alignment of one instance (METHOD §5), stage by stage."""
+
+    lift: LiftConfig = dataclasses.field(default_factory=LiftConfig)
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
+    matcher: MatcherConfig = dataclasses.field(default_factory=MatcherConfig)
+    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
+    ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
+    pool: PoolConfig = dataclasses.field(default_factory=PoolConfig)
+    n_source_points: int = 1024  # at most this many source points of the chosen view enter matching
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
+
+
+def finite(x: float) -> bool:
+    """True when ``x`` is a finite real number."""
+    return isinstance(x, (int, float)) and math.isfinite(x)

@@ -1,0 +1,1 @@
+"""Geometry: 9D transforms, camera lift/project, sampling, Procrustes solvers, the fit score."""

@@ -1,0 +1,257 @@
+"""Typed values passed between stages (DESIGN.md §3).
+
+Conventions: column vectors; ``X_cam = R @ diag(s) @ X_cad + t``; metres; camera frame x right,
+y down, z forward (OpenCV); pixel centres at integer coordinates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+
+def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
+    arr = np.asarray(value, dtype=dtype)
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+        want = "x".join("N" if s is None else str(s) for s in shape)
+        raise InputError(f"{name}: expected shape {want}, got {arr.shape}")
+    if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: contains NaN or inf")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics of an image ``width`` x ``height`` (OpenCV convention).
+
+    A pixel (u, v) with depth z lifts to ``((u - cx) z / fx, (v - cy) z / fy, z)``.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
+                raise InputError(f"intrinsics: {name}={v!r} is not a finite number")
+        if self.fx <= 0 or self.fy <= 0:
+            raise InputError(f"intrinsics: focal lengths must be > 0, got fx={self.fx}, fy={self.fy}")
+        if int(self.width) != self.width or int(self.height) != self.height or self.width < 1 or self.height < 1:
+            raise InputError(f"intrinsics: image size must be positive integers, got {self.width}x{self.height}")
+        if not (0 <= self.cx <= self.width - 1 and 0 <= self.cy <= self.height - 1):
+            raise InputError(
+                f"intrinsics: principal point ({self.cx}, {self.cy}) lies outside the "
+                f"{self.width}x{self.height} image"
+            )
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        for name in ("fx", "fy", "cx", "cy"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsic matrix."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    @classmethod
+    def from_K(cls, K: Any, width: int, height: int) -> "Camera":
+        K = _as_array("K", K, (3, 3))
+        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+
+    @classmethod
+    def from_fov(cls, fov_y_deg: float, width: int, height: int) -> "Camera":
+        """Square pixels, principal point at the image centre, vertical field of view in degrees."""
+        f = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2)
+        return cls(f, f, (width - 1) / 2, (height - 1) / 2, width, height)
+
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera for the image resized to ``width`` x ``height`` (per-axis scale).
+
+        Pixel centres map as ``u' = (u + 0.5) * width / self.width - 0.5``.
+        """
+        sx, sy = width / self.width, height / self.height
+        return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+                      width, height)
+
+    def to_dict(self) -> dict[str, float | int]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Transform9D:
+    """``X_to = R @ (s * X_from) + t``: rotation (3,3), translation (3,), per-axis scale (3,) > 0.
+
+    Name instances by their frames, e.g. ``T_cam_from_cad``. Use ``Transform9D.identity()`` and
+    ``Transform9D.rigid(R, t)`` for the common cases. The inverse and composition of anisotropic
+    transforms are in general not of this form: see ``geometry.transforms``.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    s: np.ndarray
+
+    def __post_init__(self) -> None:
+        R = _as_array("R", self.R, (3, 3))
+        t = _as_array("t", self.t, (3,))
+        s = _as_array("s", self.s, (3,))
+        if np.any(s <= 0):
+            raise InputError(f"s: scales must be > 0, got {s.tolist()}")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+            raise InputError("R: not a rotation matrix (R R^T != I or det < 0)")
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "s", s)
+
+    @classmethod
+    def identity(cls) -> "Transform9D":
+        return cls(np.eye(3), np.zeros(3), np.ones(3))
+
+    @classmethod
+    def rigid(cls, R: Any, t: Any) -> "Transform9D":
+        return cls(np.asarray(R, float), np.asarray(t, float), np.ones(3))
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """Map points (N,3) -> (N,3): ``(R @ (s * X).T).T + t``."""
+        X = np.asarray(X, dtype=np.float64)
+        return (X * self.s) @ self.R.T + self.t
+
+    def linear(self) -> np.ndarray:
+        """The 3x3 ``R @ diag(s)``."""
+        return self.R * self.s[None, :]
+
+    def matrix(self) -> np.ndarray:
+        """4x4 ``[R diag(s) | t; 0 0 0 1]``."""
+        M = np.eye(4)
+        M[:3, :3] = self.linear()
+        M[:3, 3] = self.t
+        return M
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"R": self.R.tolist(), "t": self.t.tolist(), "s": self.s.tolist()}
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """One image with one instance to align.
+
+    image: (H,W,3) uint8 RGB; depth: (H,W) float32 metres, 0 = invalid; mask: (H,W) bool;
+    camera: intrinsics of this image size. ``detection_score`` is an optional upstream confidence.
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    camera: Camera
+    detection_score: float = 1.0
+
+    def __post_init__(self) -> None:
+        img = np.asarray(self.image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise InputError(f"image: expected HxWx3 uint8, got shape {img.shape} dtype {img.dtype}")
+        H, W = img.shape[:2]
+        if (W, H) != (self.camera.width, self.camera.height):
+            raise InputError(f"intrinsics: size {self.camera.width}x{self.camera.height} does not match "
+                             f"the image {W}x{H}")
+        depth = np.asarray(self.depth, dtype=np.float32)
+        if depth.shape != (H, W):
+            raise InputError(f"depth: shape {depth.shape} does not match the image {(H, W)}")
+        mask = np.asarray(self.mask)
+        if mask.shape != (H, W):
+            raise InputError(f"mask: shape {mask.shape} does not match the image {(H, W)}")
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        object.__setattr__(self, "image", img)
+        object.__setattr__(self, "depth", depth)
+        object.__setattr__(self, "mask", mask.astype(bool))
+
+
+@dataclasses.dataclass(frozen=True)
+class Correspondences:
+    """Matches between target (camera-frame) and source (CAD-frame) points.
+
+    q_cam: (N,3) target points; p_cad: (N,3) source points; weights: (N,) similarities;
+    target_idx / source_idx: (N,) indices into the arrays they were matched from.
+    """
+
+    q_cam: np.ndarray
+    p_cad: np.ndarray
+    weights: np.ndarray
+    target_idx: np.ndarray
+    source_idx: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.q_cam.shape[0])
+
+    def subset(self, keep: np.ndarray) -> "Correspondences":
+        """The correspondences selected by an index or boolean array."""
+        return Correspondences(self.q_cam[keep], self.p_cad[keep], self.weights[keep],
+                               self.target_idx[keep], self.source_idx[keep])
+
+    @classmethod
+    def empty(cls) -> "Correspondences":
+        z3 = np.zeros((0, 3))
+        zi = np.zeros(0, dtype=np.int64)
+        return cls(z3, z3.copy(), np.zeros(0), zi, zi.copy())
+
+
+STATUSES = ("ok", "insufficient_observation", "too_few_matches", "ransac_failed")
+TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "total")
+
+
+@dataclasses.dataclass
+class AlignmentResult:
+    """The result of aligning one instance (DESIGN.md §3); ``to_dict`` is ``result.json``'s schema.
+
+    ``R``, ``t``, ``s`` are ``None`` unless status is "ok". ``fit_score`` is log det of the
+    Fisher information of the fit (METHOD §5.11), ``None`` when undefined.
+    """
+
+    status: str
+    T_cam_from_cad: Transform9D | None = None
+    fit_score: float | None = None
+    view: int | None = None
+    n_correspondences: int = 0
+    n_inliers: int = 0
+    timings_ms: dict[str, float] = dataclasses.field(default_factory=dict)
+    config_hash: str = ""
+    message: str = ""
+    diagnostics: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"status {self.status!r} not in {STATUSES}")
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_dict(self) -> dict[str, Any]:
+        T = self.T_cam_from_cad
+        return {
+            "status": self.status,
+            "R": T.R.tolist() if T is not None else None,
+            "t": T.t.tolist() if T is not None else None,
+            "s": T.s.tolist() if T is not None else None,
+            "T_cam_from_cad": T.matrix().tolist() if T is not None else None,
+            "fit_score": None if self.fit_score is None or not math.isfinite(self.fit_score)
+            else float(self.fit_score),
+            "view": self.view,
+            "n_correspondences": int(self.n_correspondences),
+            "n_inliers": int(self.n_inliers),
+            "timings_ms": {k: float(self.timings_ms.get(k, 0.0)) for k in TIMING_KEYS},
+            "config_hash": self.config_hash,
+            "message": self.message,
+        }
+
+    def to_json(self, **kw: Any) -> str:
+        return json.dumps(self.to_dict(), **kw)

@@ -1,0 +1,42 @@
+import pytest
+
+from sufleca.config import AlignerConfig, MatcherConfig, RansacConfig
+from sufleca.errors import ConfigError
+
+
+def test_defaults_follow_method():
+    cfg = AlignerConfig()
+    assert cfg.matcher.k == 12 and cfg.matcher.max_matches == 256
+    assert cfg.filter.beta == 0.25 and cfg.filter.delta == 0.40 and cfg.filter.clique_budget == 20000
+    assert cfg.ransac.confidence == 0.999 and cfg.ransac.max_iterations == 300_000
+    assert cfg.pool.views.size == 448 and len(cfg.pool.views.azimuths_deg) == 6
+
+
+def test_unknown_key_names_key_and_valid_ones():
+    with pytest.raises(ConfigError, match=r"'kk'.*valid keys: .*k,"):
+        MatcherConfig.from_dict({"kk": 3})
+
+
+def test_nested_from_dict_and_roundtrip():
+    cfg = AlignerConfig.from_dict({"matcher": {"method": "nn"}, "filter": {"enabled": False}})
+    assert cfg.matcher.method == "nn" and not cfg.filter.enabled
+    again = AlignerConfig.from_dict(cfg.to_dict())
+    assert again == cfg and again.config_hash() == cfg.config_hash()
+    assert cfg.config_hash() != AlignerConfig().config_hash()
+
+
+def test_nested_unknown_key_fails():
+    with pytest.raises(ConfigError, match="RansacConfig"):
+        AlignerConfig.from_dict({"ransac": {"iters": 5}})
+
+
+@pytest.mark.parametrize("bad", [{"method": "knn"}, {"k": 0}, {"nn_min_cosine": 2.0}])
+def test_invalid_values(bad):
+    with pytest.raises(ConfigError, match=list(bad)[0]):
+        MatcherConfig.from_dict(bad)
+
+
+def test_frozen():
+    cfg = RansacConfig()
+    with pytest.raises(Exception):
+        cfg.seed = 3  # type: ignore[misc]

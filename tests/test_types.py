@@ -1,0 +1,65 @@
+import json
+
+import numpy as np
+import pytest
+
+from sufleca.errors import InputError
+from sufleca.types import AlignmentResult, Camera, Observation, Transform9D
+
+
+def test_camera_validation():
+    with pytest.raises(InputError, match="fx"):
+        Camera(float("nan"), 500, 320, 240, 640, 480)
+    with pytest.raises(InputError, match="outside"):
+        Camera(500, 500, 700, 240, 640, 480)
+    cam = Camera(500, 510, 319.5, 239.5, 640, 480)
+    np.testing.assert_allclose(Camera.from_K(cam.K, 640, 480).K, cam.K)
+
+
+def test_camera_resized_maps_pixel_centres():
+    cam = Camera(500, 500, 319.5, 239.5, 640, 480)
+    small = cam.resized(320, 240)
+    assert small.fx == 250 and small.cx == pytest.approx(159.5)
+
+
+def test_transform_apply_and_matrix():
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T = Transform9D(R, np.array([1.0, 2, 3]), np.array([2.0, 1, 0.5]))
+    X = np.array([[1.0, 1, 1]])
+    np.testing.assert_allclose(T.apply(X), [[1 - 1, 2 + 2, 3 + 0.5]])
+    Xh = np.c_[X, np.ones(1)]
+    np.testing.assert_allclose((T.matrix() @ Xh.T).T[:, :3], T.apply(X))
+
+
+def test_transform_rejects_bad():
+    with pytest.raises(InputError, match="rotation"):
+        Transform9D(np.ones((3, 3)), np.zeros(3), np.ones(3))
+    with pytest.raises(InputError, match="scales"):
+        Transform9D(np.eye(3), np.zeros(3), np.array([1, 0, 1.0]))
+    with pytest.raises(InputError, match="NaN"):
+        Transform9D(np.eye(3), np.array([0, np.nan, 0]), np.ones(3))
+
+
+def test_observation_shape_checks():
+    cam = Camera(50, 50, 15.5, 11.5, 32, 24)
+    img = np.zeros((24, 32, 3), np.uint8)
+    with pytest.raises(InputError, match="mask"):
+        Observation(img, np.zeros((24, 32)), np.zeros((20, 32), bool), cam)
+    with pytest.raises(InputError, match="image"):
+        Observation(img[..., 0], np.zeros((24, 32)), np.zeros((24, 32), bool), cam)
+    obs = Observation(img, np.full((24, 32), np.nan), np.ones((24, 32)), cam)
+    assert obs.depth.dtype == np.float32 and np.all(obs.depth == 0) and obs.mask.dtype == bool
+
+
+def test_result_json_fields():
+    T = Transform9D.identity()
+    res = AlignmentResult("ok", T, fit_score=3.5, view=2, n_correspondences=40, n_inliers=30,
+                          timings_ms={"total": 12.0}, config_hash="abc")
+    d = json.loads(res.to_json())
+    assert set(d) >= {"status", "R", "t", "s", "T_cam_from_cad", "fit_score", "view", "n_correspondences",
+                      "n_inliers", "timings_ms", "config_hash"}
+    assert set(d["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac", "total"}
+    fail = AlignmentResult("too_few_matches").to_dict()
+    assert fail["R"] is None and fail["fit_score"] is None
+    with pytest.raises(ValueError):
+        AlignmentResult("weird")
