@@ -1,0 +1,1 @@
+"""Feature models: the dense-descriptor interface, encoders, DPT head, NOC head, variants."""
