@@ -49,6 +49,29 @@ def sample_feature_map(fmap: torch.Tensor, pixels: np.ndarray, width: int, heigh
     return F.normalize(out[0, :, 0].T, dim=1)
 
 
+def square_crop_box(mask: np.ndarray, margin: float = 0.15) -> tuple[int, int, int]:
+    """Square box ``(x0, y0, side)`` around the True pixels of ``mask`` (H,W), grown by ``margin``
+    of its side on each side; it may extend past the image (``crop_padded`` pads with zeros)."""
+    v, u = np.nonzero(np.asarray(mask, dtype=bool))
+    if u.size == 0:
+        raise InputError("mask: no pixel to crop around")
+    cx, cy = (u.min() + u.max()) / 2, (v.min() + v.max()) / 2
+    side = int(np.ceil(max(u.max() - u.min(), v.max() - v.min()) + 1) * (1 + 2 * margin))
+    side = max(side, 8)
+    return int(np.floor(cx - side / 2 + 0.5)), int(np.floor(cy - side / 2 + 0.5)), side
+
+
+def crop_padded(image: np.ndarray, x0: int, y0: int, side: int) -> np.ndarray:
+    """The ``side`` x ``side`` window of ``image`` (H,W,...) at (x0, y0), zero-padded outside."""
+    H, W = image.shape[:2]
+    out = np.zeros((side, side) + image.shape[2:], dtype=image.dtype)
+    xs0, ys0 = max(x0, 0), max(y0, 0)
+    xs1, ys1 = min(x0 + side, W), min(y0 + side, H)
+    if xs1 > xs0 and ys1 > ys0:
+        out[ys0 - y0:ys1 - y0, xs0 - x0:xs1 - x0] = image[ys0:ys1, xs0:xs1]
+    return out
+
+
 class DenseFeaturizer(abc.ABC):
     """Dense descriptor interface.
 
@@ -66,9 +89,20 @@ class DenseFeaturizer(abc.ABC):
     def feature_maps(self, images: np.ndarray) -> torch.Tensor:
         """(B,H,W,3) uint8 -> (B,dim,h,w) float32 L2-normalised over dim, covering each whole image."""
 
-    def featurize_points(self, image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-        """Descriptors (N,dim) float32, unit rows, at pixels (N,2) (u, v) of one (H,W,3) image."""
-        H, W = np.asarray(image).shape[:2]
+    def featurize_points(self, image: np.ndarray, pixels: np.ndarray,
+                         crop_mask: np.ndarray | None = None, crop_margin: float = 0.15) -> np.ndarray:
+        """Descriptors (N,dim) float32, unit rows, at pixels (N,2) (u, v) of one (H,W,3) image.
+
+        With ``crop_mask`` (H,W) bool, only the square crop around the mask (``square_crop_box``)
+        is featurised, so a small object fills the model's input; pixels stay in image coordinates.
+        """
+        image = np.asarray(image)
+        pixels = np.asarray(pixels, dtype=np.float64)
+        if crop_mask is not None:
+            x0, y0, side = square_crop_box(crop_mask, crop_margin)
+            image = crop_padded(image, x0, y0, side)
+            pixels = pixels - np.array([x0, y0], dtype=np.float64)
+        H, W = image.shape[:2]
         with torch.no_grad():
             fmap = self.feature_maps(image)[0]
             return sample_feature_map(fmap, pixels, W, H).cpu().numpy()
