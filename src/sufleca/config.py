@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 from typing import Any, Mapping, TypeVar
 
 from .errors import ConfigError
@@ -257,12 +256,14 @@ class AlignerConfig(ConfigBase):
     ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
     pool: PoolConfig = dataclasses.field(default_factory=PoolConfig)
     n_source_points: int = 1024  # at most this many source points of the chosen view enter matching
+    # "crop": featurise a square crop around each instance mask (our small CPU models are trained
+    # on such crops); "image": featurise the whole image once, resized (the release's behaviour).
+    featurize: str = "crop"
+    crop_margin: float = 0.15  # crop side grows by this fraction on each side
 
     def __post_init__(self) -> None:
         n = type(self).__name__
         _check(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
+        _check(self.featurize in ("crop", "image"), n, "featurize", self.featurize, "must be 'crop' or 'image'")
+        _check(0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin, "must be in [0, 2]")
 
-
-def finite(x: float) -> bool:
-    """True when ``x`` is a finite real number."""
-    return isinstance(x, (int, float)) and math.isfinite(x)
