@@ -213,7 +213,10 @@ class AlignmentResult:
     """The result of aligning one instance (DESIGN.md §3); ``to_dict`` is ``result.json``'s schema.
 
     ``R``, ``t``, ``s`` are ``None`` unless status is "ok". ``fit_score`` is log det of the
-    Fisher information of the fit (METHOD §5.11), ``None`` when undefined.
+    Fisher information of the fit (METHOD §5.11), ``None`` when undefined. ``diagnostics`` holds
+    per-stage facts (matcher, filter, view scores, clique size, RANSAC iterations, ...); its
+    JSON-serialisable entries go to ``result.json``, arrays (correspondences, inliers, lifted
+    points) stay in memory for visualisation.
     """
 
     status: str
@@ -251,6 +254,8 @@ class AlignmentResult:
             "timings_ms": {k: float(self.timings_ms.get(k, 0.0)) for k in TIMING_KEYS},
             "config_hash": self.config_hash,
             "message": self.message,
+            "diagnostics": {k: v for k, v in self.diagnostics.items()
+                            if v is None or isinstance(v, (bool, int, float, str, list))},
         }
 
     def to_json(self, **kw: Any) -> str:
