@@ -1,0 +1,93 @@
+"""Pictures and 3D files people look at: overlays of aligned CADs, glTF scenes.
+
+``overlay`` draws each aligned CAD over the photo as a filled translucent silhouette with an
+outline (rendered with the project renderer at the photo's intrinsics). ``export_scene`` writes
+the lifted target points and the aligned CADs into one .glb; the OpenCV camera frame (y down,
+z forward) is turned into glTF's (y up, z backward) by a 180° rotation about x, so the scene opens
+upright in any glTF viewer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from PIL import Image, ImageDraw
+from scipy import ndimage
+
+from .render.mesh import Mesh
+from .types import Camera, Transform9D
+
+# Distinct colours for up to 10 objects, then they repeat.
+PALETTE = np.array([
+    (230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+    (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128)], dtype=np.uint8)
+
+_CV_TO_GL = np.diag([1.0, -1.0, -1.0])
+
+
+def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]],
+            labels: Sequence[str] | None = None, alpha: float = 0.45, renderer=None) -> np.ndarray:
+    """The photo (H,W,3) uint8 with each (mesh, T_cam_from_cad) drawn as a translucent fill and outline.
+
+    Objects occlude each other by depth. ``labels`` (one per object) are written at each
+    silhouette's top-left corner. Returns a new (H,W,3) uint8 image.
+    """
+    out = np.asarray(image, dtype=np.uint8).copy()
+    if not objects:
+        return out
+    if renderer is None:
+        from .render.renderer import Renderer
+
+        renderer = Renderer(camera.width, camera.height)
+    ren = renderer.render(camera, list(objects), background=(0, 0, 0))
+    inst = ren.instance
+    blend = out.astype(np.float32)
+    for i in range(len(objects)):
+        sil = inst == i + 1
+        if not sil.any():
+            continue
+        col = PALETTE[i % len(PALETTE)].astype(np.float32)
+        blend[sil] = (1 - alpha) * blend[sil] + alpha * col
+        edge = sil & ~ndimage.binary_erosion(sil, iterations=2)
+        blend[edge] = col
+    out = np.clip(blend, 0, 255).astype(np.uint8)
+    if labels:
+        pil = Image.fromarray(out)
+        draw = ImageDraw.Draw(pil)
+        for i, text in enumerate(labels[: len(objects)]):
+            v, u = np.nonzero(inst == i + 1)
+            if u.size:
+                xy = (int(u.min()), max(int(v.min()) - 12, 0))
+                draw.rectangle([xy[0], xy[1], xy[0] + 7 * len(text) + 4, xy[1] + 12],
+                               fill=tuple(int(c) for c in PALETTE[i % len(PALETTE)]))
+                draw.text((xy[0] + 2, xy[1]), text, fill=(255, 255, 255))
+        out = np.asarray(pil)
+    return out
+
+
+def save_png(path: str | Path, image: np.ndarray) -> None:
+    """Write an (H,W,3) uint8 image as PNG."""
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(str(path))
+
+
+def export_scene(path: str | Path, points_cam: np.ndarray | None, objects: Sequence[tuple[Mesh, Transform9D]],
+                 point_colors: np.ndarray | None = None) -> None:
+    """Write a .glb with the target points (N,3) camera frame and each mesh posed by T_cam_from_cad."""
+    import trimesh
+
+    scene = trimesh.Scene()
+    if points_cam is not None and len(points_cam):
+        pts = np.asarray(points_cam, dtype=np.float64) @ _CV_TO_GL.T
+        cols = (np.asarray(point_colors, dtype=np.uint8) if point_colors is not None
+                else np.tile(np.array([[200, 200, 200]], np.uint8), (len(pts), 1)))
+        cols = np.concatenate([cols, np.full((len(cols), 1), 255, np.uint8)], axis=1)
+        scene.add_geometry(trimesh.PointCloud(pts, colors=cols), geom_name="target_points")
+    for i, (mesh, T) in enumerate(objects):
+        verts = T.apply(mesh.vertices) @ _CV_TO_GL.T
+        col = np.append(PALETTE[i % len(PALETTE)], 255).astype(np.uint8)
+        tm = trimesh.Trimesh(verts, mesh.faces, process=False,
+                             vertex_colors=np.tile(col, (len(verts), 1)))
+        scene.add_geometry(tm, geom_name=f"cad_{i}_{mesh.name}")
+    scene.export(str(path))

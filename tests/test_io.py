@@ -1,0 +1,49 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sufleca.errors import InputError
+from sufleca.io import parse_intrinsics, read_depth, read_image, read_mask
+
+
+def test_read_depth_png_and_npy(tmp_path):
+    mm = np.array([[0, 1000], [2500, 65535]], np.uint16)
+    Image.fromarray(mm).save(tmp_path / "d.png")
+    np.testing.assert_allclose(read_depth(tmp_path / "d.png"), [[0, 1.0], [2.5, 65.535]], rtol=1e-6)
+    np.testing.assert_allclose(read_depth(tmp_path / "d.png", depth_scale=4000), mm / 4000.0, rtol=1e-6)
+    np.save(tmp_path / "d.npy", np.array([[np.nan, -1], [1.5, np.inf]], np.float32))
+    np.testing.assert_array_equal(read_depth(tmp_path / "d.npy"), [[0, 0], [1.5, 0]])
+
+
+def test_missing_and_unreadable_files_name_the_file(tmp_path):
+    with pytest.raises(InputError, match="image: file not found: .*nope.png"):
+        read_image(tmp_path / "nope.png")
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="depth: cannot read image .*bad.png"):
+        read_depth(tmp_path / "bad.png")
+
+
+def test_read_mask_nonzero_and_instance(tmp_path):
+    m = np.array([[0, 3], [5, 3]], np.uint8)
+    Image.fromarray(m).save(tmp_path / "m.png")
+    np.testing.assert_array_equal(read_mask(tmp_path / "m.png"), m != 0)
+    np.testing.assert_array_equal(read_mask(tmp_path / "m.png", instance=3), m == 3)
+
+
+def test_intrinsics_forms(tmp_path):
+    cam = parse_intrinsics("500,510,319.5,239.5", 640, 480)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (500, 510, 319.5, 239.5)
+    (tmp_path / "k.json").write_text(json.dumps({"K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]]}))
+    assert parse_intrinsics(str(tmp_path / "k.json"), 640, 480).cx == 320
+    (tmp_path / "k2.json").write_text(json.dumps({"fx": 500, "fy": 500, "cx": 320}))
+    with pytest.raises(InputError, match="lacks field.*cy"):
+        parse_intrinsics(str(tmp_path / "k2.json"), 640, 480)
+    with pytest.raises(InputError, match="outside"):
+        parse_intrinsics("500,500,900,240", 640, 480)
+    with pytest.raises(InputError, match="fx,fy,cx,cy"):
+        parse_intrinsics("500,500", 640, 480)
+    (tmp_path / "k3.json").write_text(json.dumps({"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 320}))
+    with pytest.raises(InputError, match="width=320"):
+        parse_intrinsics(str(tmp_path / "k3.json"), 640, 480)
