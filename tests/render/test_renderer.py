@@ -186,7 +186,7 @@ def test_missing_backend_raises_render_error_with_install_hint(monkeypatch):
     import moderngl
 
     def broken(*args, **kwargs):
-        raise Exception("eglGetDisplay failed")
+        raise RuntimeError("eglGetDisplay failed")
 
     monkeypatch.setattr(moderngl, "create_standalone_context", broken)
     with pytest.raises(RenderError, match="apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"):
@@ -200,3 +200,23 @@ def test_render_output_is_frozen(renderer, camera):
         out.rgb = None
     assert out.rgb.dtype == np.uint8 and out.depth.dtype == np.float32 and out.instance.dtype == np.int32
     assert out.points_cad.shape == (H, W, 3) and out.normals_cam.shape == (H, W, 3)
+
+
+def test_point_map_agrees_with_depth_on_reference_mesh_with_anisotropic_pose(renderer, camera):
+    from pathlib import Path
+
+    from sufleca.render.mesh import load_mesh
+
+    path = Path(__file__).resolve().parents[3] / "shared" / "data" / "polyhaven-furniture" / \
+        "painted_wooden_cabinet_1k.gltf"
+    if not path.exists():
+        pytest.skip(f"reference mesh {path} absent")
+    mesh = load_mesh(path)
+    T = Transform9D(random_rotation(np.random.default_rng(4)), np.array([0.0, 0.0, 0.0]),
+                    np.array([1.3, 0.8, 1.1]))
+    T = Transform9D(T.R, -T.apply(mesh.center[None])[0] + [0.05, 0.0, 3.0], T.s)  # centre at z = 3
+    out = renderer.render(camera, [(mesh, T)])
+    assert out.mask.sum() > 3000
+    X_cam, pix = lift_depth(out.depth, camera)
+    err = np.linalg.norm(inverse_apply(T, X_cam) - out.points_cad[pix[:, 1], pix[:, 0]], axis=1)
+    assert err.max() < 1e-3

@@ -3,15 +3,48 @@
 Coordinates are in the CAD frame (the file's own frame), metres, with a declared up axis
 (``"+y"`` for glTF/ShapeNet/procedural furniture). Colour comes from a texture (``uv`` +
 ``texture``) or from ``vertex_colors``; when neither is present the mesh renders light grey.
+
+Texture coordinates follow the OBJ convention: ``v`` points up and ``(0, 0)`` is the bottom-left
+corner of the image, so texel row ``(1 - v) * h`` of ``texture`` (row 0 = the image's top row)
+is sampled. glTF stores ``v`` downwards; trimesh flips it on load (and back on export), so a
+``Mesh`` from any format uses the same convention and the renderer samples ``(u, 1 - v)``.
+
+``load_mesh`` reads .obj (+ .mtl and textures), .ply, .off, .stl, .glb and .gltf through trimesh.
+A scene (glTF nodes, multi-object OBJ) is flattened: each part's node transform is applied and the
+parts are concatenated. Colour sources are merged into one:
+
+- parts sharing one texture keep it;
+- parts with different textures are baked into one texture atlas (shelf-packed tiles padded by
+  wrapping, so bilinear lookups near a tile border match repeat-wrap sampling of the original;
+  uniformly coloured or uncoloured parts get a small solid tile) with remapped uvs, when all uvs lie
+  in [0, 1] and the atlas fits ``MAX_ATLAS_SIZE``;
+- otherwise (repeating uvs, per-vertex colours beside textures, an oversized atlas) every part gets
+  per-vertex colours, textured parts sampled bilinearly from their texture at the vertex uvs (this
+  loses texture detail between vertices);
+- face colours become per-vertex colours on unshared vertices (three per face).
+
+glTF's ``baseColorFactor`` multiplies the texture; without a texture it is a linear colour and is
+converted to sRGB. Alpha is dropped.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import InputError
+
+MESH_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
+SAVE_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb")
+DEFAULT_COLOR = (199, 199, 199)  # uint8 RGB of meshes (or parts) without any colour
+MAX_ATLAS_SIZE = 8192  # pixels per side of a baked texture atlas
+ATLAS_PADDING = 8  # wrap-around pixels around each atlas tile (keeps mip levels <= 3 clean)
 
 UP_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1),
            "-z": (0, 0, -1)}
@@ -90,3 +123,349 @@ class Mesh:
     @property
     def has_texture(self) -> bool:
         return self.uv is not None and self.texture is not None
+
+
+# --------------------------------------------------------------------------------------------
+# Hashing
+# --------------------------------------------------------------------------------------------
+def mesh_hash(mesh: Mesh) -> str:
+    """16 hex digits of the sha256 of the mesh's geometry, colour data and up axis.
+
+    Covers vertices, faces, uv, texture (with its shape) and vertex colours byte for byte, plus
+    ``up_axis`` (it changes the render views); not ``name``. Keys render-pool caches.
+    """
+    h = hashlib.sha256()
+    for label, arr in (("v", mesh.vertices), ("f", mesh.faces), ("uv", mesh.uv), ("tex", mesh.texture),
+                       ("vc", mesh.vertex_colors)):
+        h.update(label.encode())
+        if arr is None:
+            h.update(b"none")
+        else:
+            h.update(str(arr.shape).encode())
+            h.update(np.ascontiguousarray(arr).tobytes())
+    h.update(mesh.up_axis.encode())
+    return h.hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Part:
+    """One scene part in the CAD frame: exactly one of (uv + texture), colors, or neither."""
+
+    vertices: np.ndarray  # (n,3) float64
+    faces: np.ndarray  # (m,3) int64
+    uv: np.ndarray | None = None  # (n,2), OBJ convention
+    texture: np.ndarray | None = None  # (h,w,3) uint8
+    colors: np.ndarray | None = None  # (n,3) uint8
+
+    @property
+    def uniform_color(self) -> np.ndarray | None:
+        """(3,) uint8 when the part has one colour everywhere (or none: the default)."""
+        if self.texture is not None:
+            return None
+        if self.colors is None:
+            return np.asarray(DEFAULT_COLOR, dtype=np.uint8)
+        if np.all(self.colors == self.colors[0]):
+            return self.colors[0]
+        return None
+
+
+def _image_array(image: Any) -> np.ndarray | None:
+    """PIL image (any mode) or array -> (h,w,3) uint8, or None."""
+    if image is None:
+        return None
+    if hasattr(image, "convert"):
+        arr = np.asarray(image.convert("RGB"))
+    else:
+        arr = np.asarray(image)
+        if arr.ndim == 2:
+            arr = np.repeat(arr[..., None], 3, axis=2)
+        arr = arr[..., :3]
+        if arr.dtype != np.uint8:
+            arr = np.clip(np.round(arr * (255.0 if arr.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
+    if arr.ndim != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        return None
+    return np.ascontiguousarray(arr, dtype=np.uint8)
+
+
+def _linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """Linear colour in [0, 1] -> sRGB in [0, 1] (the standard piecewise curve)."""
+    c = np.clip(c, 0.0, 1.0)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+
+
+def _material_texture_and_color(material: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(texture (h,w,3) uint8 | None, colour (3,) uint8 | None) of a trimesh material."""
+    from trimesh.visual.material import PBRMaterial, SimpleMaterial
+
+    if isinstance(material, PBRMaterial):
+        factor = None if material.baseColorFactor is None else \
+            np.asarray(material.baseColorFactor, dtype=np.float64)[:3] / 255.0
+        tex = _image_array(material.baseColorTexture)
+        if tex is not None:
+            if factor is not None and not np.allclose(factor, 1.0):
+                tex = np.clip(np.round(tex * factor), 0, 255).astype(np.uint8)
+            return tex, None
+        if factor is not None:
+            return None, np.round(_linear_to_srgb(factor) * 255).astype(np.uint8)
+        return None, None
+    if isinstance(material, SimpleMaterial):
+        tex = _image_array(material.image)
+        if tex is not None:
+            return tex, None
+        diffuse = getattr(material, "diffuse", None)
+        if diffuse is not None:
+            return None, np.asarray(diffuse, dtype=np.uint8)[:3]
+    return None, None
+
+
+def _part_from_trimesh(geom: Any, transform: np.ndarray) -> _Part | None:
+    """A trimesh.Trimesh (with its visual) placed by a 4x4 node transform -> _Part."""
+    V = np.asarray(geom.vertices, dtype=np.float64)
+    F = np.asarray(geom.faces, dtype=np.int64)
+    if V.shape[0] == 0 or F.ndim != 2 or F.shape[0] == 0:
+        return None
+    V = V @ transform[:3, :3].T + transform[:3, 3]
+    visual = geom.visual
+    kind = getattr(visual, "kind", None)
+    if kind == "texture":
+        uv = getattr(visual, "uv", None)
+        tex, color = _material_texture_and_color(visual.material)
+        if tex is not None and uv is not None and len(uv) == len(V) and np.all(np.isfinite(uv)):
+            return _Part(V, F, uv=np.asarray(uv, dtype=np.float64), texture=tex)
+        if color is not None:
+            return _Part(V, F, colors=np.tile(color, (len(V), 1)))
+        return _Part(V, F)
+    if kind == "vertex":
+        return _Part(V, F, colors=np.asarray(visual.vertex_colors, dtype=np.uint8)[:, :3])
+    if kind == "face":
+        fc = np.asarray(visual.face_colors, dtype=np.uint8)[:, :3]
+        return _Part(V[F].reshape(-1, 3), np.arange(3 * len(F), dtype=np.int64).reshape(-1, 3),
+                     colors=np.repeat(fc, 3, axis=0))
+    return _Part(V, F)
+
+
+def _sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear texture lookup (repeat wrap) at uv (n,2), OBJ convention -> (n,3) uint8."""
+    h, w = texture.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * w - 0.5
+    y = np.mod(1.0 - uv[:, 1], 1.0) * h - 0.5
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    tex = texture.astype(np.float64)
+
+    def at(xi: np.ndarray, yi: np.ndarray) -> np.ndarray:
+        return tex[np.mod(yi, h), np.mod(xi, w)]
+
+    out = (at(x0, y0) * (1 - fx) * (1 - fy) + at(x0 + 1, y0) * fx * (1 - fy)
+           + at(x0, y0 + 1) * (1 - fx) * fy + at(x0 + 1, y0 + 1) * fx * fy)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def _pack_atlas(tiles: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]] | None:
+    """Shelf-pack padded tiles; returns (atlas, content origin (x, y) per tile) or None if too big."""
+    pad = ATLAS_PADDING
+    sizes = [(t.shape[1] + 2 * pad, t.shape[0] + 2 * pad) for t in tiles]
+    area = sum(w * h for w, h in sizes)
+    row_limit = max(max(w for w, _ in sizes), int(np.ceil(np.sqrt(area))))
+    order = sorted(range(len(tiles)), key=lambda i: -sizes[i][1])
+    origins: list[tuple[int, int]] = [(0, 0)] * len(tiles)
+    x = y = row_h = width = 0
+    for i in order:
+        w, h = sizes[i]
+        if x > 0 and x + w > row_limit:
+            y += row_h
+            x = row_h = 0
+        origins[i] = (x, y)
+        x += w
+        row_h = max(row_h, h)
+        width = max(width, x)
+    height = y + row_h
+    if width > MAX_ATLAS_SIZE or height > MAX_ATLAS_SIZE:
+        return None
+    atlas = np.zeros((height, width, 3), dtype=np.uint8)
+    content = []
+    for i, tile in enumerate(tiles):
+        x0, y0 = origins[i]
+        padded = np.pad(tile, ((pad, pad), (pad, pad), (0, 0)), mode="wrap")  # as GL_REPEAT sampling
+        atlas[y0:y0 + padded.shape[0], x0:x0 + padded.shape[1]] = padded
+        content.append((x0 + pad, y0 + pad))
+    return atlas, content
+
+
+def _same_texture(a: np.ndarray, b: np.ndarray) -> bool:
+    return a is b or (a.shape == b.shape and np.array_equal(a, b))
+
+
+def _merge_parts(parts: list[_Part], up_axis: str, name: str) -> Mesh:
+    """Concatenate parts into one Mesh with one colour source (see the module docstring)."""
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
+    V = np.concatenate([p.vertices for p in parts])
+    F = np.concatenate([p.faces + o for p, o in zip(parts, offsets[:-1])])
+    textured = [p for p in parts if p.texture is not None]
+    if not textured:
+        if all(p.colors is None for p in parts):
+            return Mesh(V, F, up_axis=up_axis, name=name)
+        colors = np.concatenate([p.colors if p.colors is not None else
+                                 np.tile(np.asarray(DEFAULT_COLOR, np.uint8), (len(p.vertices), 1))
+                                 for p in parts])
+        return Mesh(V, F, vertex_colors=colors, up_axis=up_axis, name=name)
+    if len(textured) == len(parts) and all(_same_texture(p.texture, textured[0].texture) for p in textured):
+        uv = np.concatenate([p.uv for p in parts])
+        return Mesh(V, F, uv=uv, texture=textured[0].texture, up_axis=up_axis, name=name)
+    atlas = None
+    tol = 1e-4
+    if all(p.uniform_color is not None or (p.uv.min() >= -tol and p.uv.max() <= 1 + tol) for p in parts):
+        tiles: list[np.ndarray] = []
+        tile_of_part: list[int] = []
+        for p in parts:
+            img = p.texture if p.texture is not None else np.tile(p.uniform_color, (4, 4, 1))
+            j = next((k for k, t in enumerate(tiles) if _same_texture(t, img)), None)
+            if j is None:
+                tiles.append(img)
+                j = len(tiles) - 1
+            tile_of_part.append(j)
+        atlas = _pack_atlas(tiles)
+    if atlas is not None:
+        image, origins = atlas
+        Ha, Wa = image.shape[:2]
+        uvs = []
+        for p, j in zip(parts, tile_of_part):
+            h, w = tiles[j].shape[:2]
+            x0, y0 = origins[j]
+            uv = np.clip(p.uv, 0.0, 1.0) if p.texture is not None else np.full((len(p.vertices), 2), 0.5)
+            u = (x0 + uv[:, 0] * w) / Wa
+            v = 1.0 - (y0 + (1.0 - uv[:, 1]) * h) / Ha
+            uvs.append(np.stack([u, v], axis=1))
+        return Mesh(V, F, uv=np.concatenate(uvs), texture=image, up_axis=up_axis, name=name)
+    colors = []
+    for p in parts:
+        if p.texture is not None:
+            colors.append(_sample_texture(p.texture, p.uv))
+        elif p.colors is not None:
+            colors.append(p.colors)
+        else:
+            colors.append(np.tile(np.asarray(DEFAULT_COLOR, np.uint8), (len(p.vertices), 1)))
+    return Mesh(V, F, vertex_colors=np.concatenate(colors), up_axis=up_axis, name=name)
+
+
+def _check_file(path: Path, what: str = "mesh file") -> None:
+    if not path.exists():
+        raise InputError(f"{what} {str(path)!r}: not found")
+    if not path.is_file():
+        raise InputError(f"{what} {str(path)!r}: not a regular file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{what} {str(path)!r}: empty file")
+
+
+def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = None) -> Mesh:
+    """Read a triangle mesh (.obj, .ply, .off, .stl, .glb, .gltf) into a ``Mesh`` in its own frame.
+
+    Scene node transforms are applied and parts concatenated; textures and colours are kept as the
+    module docstring describes. ``up_axis`` declares the file's up direction (it is not stored in
+    mesh files; glTF and ShapeNet use "+y"); ``name`` defaults to the file stem. Raises a one-line
+    ``InputError`` naming the file when it is missing, empty, unreadable or holds no triangles.
+    """
+    import trimesh
+
+    p = Path(path)
+    if up_axis not in UP_AXES:
+        raise InputError(f"up_axis {up_axis!r} not in {sorted(UP_AXES)}")
+    ext = p.suffix.lower()
+    if ext not in MESH_FORMATS:
+        raise InputError(f"mesh file {str(p)!r}: unsupported extension {ext!r}; use one of {MESH_FORMATS}")
+    _check_file(p)
+    try:
+        loaded = trimesh.load(str(p), process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many unrelated types for malformed files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"mesh file {str(p)!r}: cannot be read as {ext[1:]} ({first})") from None
+    parts: list[_Part] = []
+    if isinstance(loaded, trimesh.Scene):
+        for node in loaded.graph.nodes_geometry:
+            transform, geom_name = loaded.graph[node]
+            geom = loaded.geometry.get(geom_name)
+            if isinstance(geom, trimesh.Trimesh):
+                part = _part_from_trimesh(geom, np.asarray(transform, dtype=np.float64))
+                if part is not None:
+                    parts.append(part)
+    elif isinstance(loaded, trimesh.Trimesh):
+        part = _part_from_trimesh(loaded, np.eye(4))
+        if part is not None:
+            parts.append(part)
+    if not parts:
+        raise InputError(f"mesh file {str(p)!r}: contains no triangles")
+    V = np.concatenate([q.vertices for q in parts])
+    if not np.all(np.isfinite(V)):
+        raise InputError(f"mesh file {str(p)!r}: vertices contain NaN or inf")
+    return _merge_parts(parts, up_axis, name if name is not None else p.stem)
+
+
+# --------------------------------------------------------------------------------------------
+# Saving
+# --------------------------------------------------------------------------------------------
+def _to_trimesh(mesh: Mesh, bake_texture: bool) -> Any:
+    """Mesh -> trimesh.Trimesh with its texture (or, with ``bake_texture``, vertex colours)."""
+    import trimesh
+    from PIL import Image
+
+    if mesh.has_texture and not bake_texture:
+        visual = trimesh.visual.TextureVisuals(
+            uv=mesh.uv.astype(np.float64),
+            material=trimesh.visual.material.SimpleMaterial(image=Image.fromarray(mesh.texture),
+                                                             diffuse=(255, 255, 255, 255)))
+    elif mesh.has_texture:
+        visual = trimesh.visual.ColorVisuals(vertex_colors=_sample_texture(mesh.texture, mesh.uv.astype(np.float64)))
+    elif mesh.vertex_colors is not None:
+        visual = trimesh.visual.ColorVisuals(vertex_colors=mesh.vertex_colors)
+    else:
+        visual = None
+    return trimesh.Trimesh(mesh.vertices.astype(np.float64), mesh.faces, visual=visual, process=False)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_mesh(mesh: Mesh, path: str | os.PathLike) -> list[Path]:
+    """Write ``mesh`` to .glb, .obj, .ply, .off or .stl (each file atomically); returns the files.
+
+    Colour kept: .glb embeds the texture or vertex colours; .obj writes ``<stem>.mtl`` and
+    ``<stem>.png`` beside it for a texture (vertex colours go into the ``v`` lines); .ply stores
+    vertex colours (a texture is baked to vertex colours); .off and .stl store geometry only. The
+    up axis is not stored: pass it again to ``load_mesh``.
+    """
+    import trimesh.exchange.obj
+
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in SAVE_FORMATS:
+        raise InputError(f"mesh file {str(p)!r}: cannot save {ext!r}; use one of {SAVE_FORMATS}")
+    if not p.parent.is_dir():
+        raise InputError(f"mesh file {str(p)!r}: folder {str(p.parent)!r} does not exist")
+    written: list[Path] = []
+    if ext == ".obj":
+        tm = _to_trimesh(mesh, bake_texture=False)
+        text, extra = trimesh.exchange.obj.export_obj(tm, include_texture=True, return_texture=True,
+                                                      mtl_name=f"{p.stem}.mtl", include_normals=False)
+        for fname, blob in extra.items():
+            target = p.parent / fname
+            _atomic_write(target, blob)
+            written.append(target)
+        _atomic_write(p, text.encode())
+    else:
+        tm = _to_trimesh(mesh, bake_texture=ext == ".ply")
+        blob = tm.export(file_type=ext[1:])
+        _atomic_write(p, blob if isinstance(blob, bytes) else blob.encode())
+    written.append(p)
+    return written

@@ -28,18 +28,18 @@ import collections
 import dataclasses
 import functools
 import weakref
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from ..errors import InputError, RenderError
 from ..types import Camera, Transform9D
-from .mesh import Mesh
+from .mesh import DEFAULT_COLOR, Mesh
 
 INSTALL_HINT = ("install an EGL/OpenGL stack, e.g. `apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri` "
                 "(Debian/Ubuntu), or a GPU driver providing EGL")
 
-DEFAULT_GREY = (0.78, 0.78, 0.78)  # albedo of meshes without texture or vertex colours
 
 _VERTEX_SHADER = """
 #version 330
@@ -153,7 +153,7 @@ def gl_context() -> Any:
         raise RenderError(f"moderngl is not importable ({exc}); `pip install moderngl`") from None
     try:
         ctx = moderngl.create_standalone_context(backend="egl", require=330)
-    except Exception as exc:  # the backends raise bare Exceptions with driver messages
+    except Exception as exc:  # noqa: BLE001 - the EGL backends raise bare Exceptions with driver messages
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise RenderError(f"no usable OpenGL (EGL) context: {msg}; {INSTALL_HINT}") from None
     return ctx
@@ -215,7 +215,7 @@ class _GpuMesh:
         if mesh.vertex_colors is not None:
             data[:, 5:8] = mesh.vertex_colors.astype(np.float32) / 255.0
         else:
-            data[:, 5:8] = DEFAULT_GREY
+            data[:, 5:8] = np.asarray(DEFAULT_COLOR, np.float32) / 255.0
         self.vbo = ctx.buffer(data.tobytes())
         self.ibo = ctx.buffer(np.ascontiguousarray(mesh.faces, dtype=np.int32).tobytes())
         self.vao = ctx.vertex_array(program, [(self.vbo, "3f 2f 3f", "in_pos", "in_uv", "in_color")],
@@ -281,7 +281,7 @@ class Renderer:
                                  ctx.renderbuffer(size, 1, dtype="i4")]  # instance id
             self._zbuffer = ctx.depth_renderbuffer(size)
             self._fbo = ctx.framebuffer(color_attachments=self._attachments, depth_attachment=self._zbuffer)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - moderngl raises bare Exceptions for GL failures
             raise RenderError(f"renderer: could not set up GL resources ({exc}); {INSTALL_HINT}") from None
         self._meshes: collections.OrderedDict[int, tuple[weakref.ref, _GpuMesh]] = collections.OrderedDict()
         self._cached_bytes = 0
