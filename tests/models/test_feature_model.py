@@ -1,0 +1,208 @@
+import numpy as np
+import pytest
+import torch
+
+from sufleca.errors import ConfigError, InputError
+from sufleca.models.base import DenseFeaturizer
+from sufleca.models.feature_model import (
+    VARIANTS,
+    FeatureModel,
+    FeatureModelConfig,
+    default_model_path,
+    load_model,
+    read_model_file,
+    save_model,
+)
+
+TINY = FeatureModelConfig(input_size=64, dim=8, n_bins=6, hidden=16, noc_hidden=8,
+                          cnn_channels=(8, 8, 16, 16), cnn_blocks=(1, 1, 1, 1))
+
+
+def _model(cfg=TINY, seed=0, noc=True):
+    torch.manual_seed(seed)
+    return FeatureModel(cfg, with_noc_head=noc)
+
+
+def _image(h=50, w=70, seed=0):
+    return (np.random.default_rng(seed).random((h, w, 3)) * 255).astype(np.uint8)
+
+
+def test_forward_shapes():
+    m = _model()
+    out = m(torch.rand(2, 3, 64, 64))
+    assert out["descriptors"].shape == (2, 8, 16, 16) and out["descriptors"].dtype == torch.float32
+    assert out["features"].shape == (2, 8, 16, 16)
+    assert out["noc_logits"].shape == (2, 18, 16, 16)
+    torch.testing.assert_close(out["descriptors"].norm(dim=1), torch.ones(2, 16, 16))
+    assert "noc_logits" not in m(torch.rand(1, 3, 64, 64), with_noc=False)
+    assert "noc_logits" not in _model(noc=False)(torch.rand(1, 3, 64, 64))
+
+
+def test_is_dense_featurizer():
+    m = _model(noc=False)
+    assert isinstance(m, DenseFeaturizer)
+    assert m.dim == 8 and m.input_size == 64 and m.device == torch.device("cpu")
+    fm = m.feature_maps(np.stack([_image(), _image(seed=1)]))
+    assert fm.shape == (2, 8, 16, 16)
+    torch.testing.assert_close(fm.norm(dim=1), torch.ones(2, 16, 16))
+    full = m.featurize(_image())
+    assert full.shape == (50, 70, 8) and full.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(full, axis=-1), 1, atol=1e-5)
+    pts = m.featurize_points(_image(), np.array([[3, 4], [60, 40]]))
+    assert pts.shape == (2, 8)
+
+
+def test_feature_maps_restores_training_mode():
+    m = _model()
+    m.train()
+    m.feature_maps(_image())
+    assert m.training
+
+
+def test_blend_dimension():
+    cfg = TINY.replace(blend=True)
+    m = _model(cfg)
+    assert m.dim == 8 + 16
+    out = m(torch.rand(1, 3, 64, 64))
+    assert out["descriptors"].shape == (1, 24, 16, 16)
+    torch.testing.assert_close(out["descriptors"].norm(dim=1), torch.ones(1, 16, 16))
+    assert VARIANTS["blend"].out_dim == 1152
+
+
+def test_variants_match_method():
+    assert (VARIANTS["base"].dim, VARIANTS["base"].n_bins, VARIANTS["base"].input_size) == (384, 64, 448)
+    assert (VARIANTS["s"].dim, VARIANTS["s"].n_bins) == (256, 50)
+    assert VARIANTS["small"].encoder == "small_cnn"
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="input_size"):
+        FeatureModelConfig(input_size=100)
+    with pytest.raises(ConfigError, match="encoder"):
+        FeatureModelConfig(encoder="resnet50")
+    with pytest.raises(ConfigError, match="unknown key"):
+        FeatureModelConfig.from_dict({"dims": 3})
+
+
+def test_weights_hash_tracks_weights_not_noc_head():
+    m = _model()
+    h0 = m.weights_hash
+    assert len(h0) == 16 and h0 == _model().weights_hash
+    with torch.no_grad():
+        m.noc_head.conv2.bias.add_(1.0)
+    assert m.weights_hash == h0  # the NOC head is not part of featurisation
+    with torch.no_grad():
+        m.head.out.bias.add_(1.0)
+    assert m.weights_hash != h0
+
+
+def test_save_load_round_trip(tmp_path, capsys):
+    m = _model()
+    path = tmp_path / "m.pt"
+    h = save_model(m, path, meta={"note": "test"})
+    blob = read_model_file(path)
+    assert blob["weights_hash"] == h and blob["meta"]["note"] == "test"
+    loaded = load_model(path)
+    assert loaded.noc_head is None and not loaded.training
+    assert loaded.weights_hash == h
+    err = capsys.readouterr().err
+    assert str(path) in err and h in err and len(err.strip().splitlines()) == 1
+    img = _image()
+    m.eval()
+    np.testing.assert_array_equal(m.featurize(img), loaded.featurize(img))
+    with_head = load_model(path, with_noc_head=True, verbose=False)
+    x = torch.rand(1, 3, 64, 64)
+    torch.testing.assert_close(with_head(x)["noc_logits"], m(x)["noc_logits"], rtol=0, atol=0)
+
+
+def test_inference_file_without_noc_head(tmp_path):
+    m = _model()
+    path = tmp_path / "m.pt"
+    save_model(m, path, include_noc_head=False)
+    assert not any(k.startswith("noc_head.") for k in read_model_file(path)["state_dict"])
+    load_model(path, verbose=False)
+    with pytest.raises(InputError, match="missing keys .*noc_head.conv1.weight"):
+        load_model(path, with_noc_head=True, verbose=False)
+
+
+def _write_blob(path, blob):
+    torch.save(blob, path)
+
+
+def test_missing_and_unexpected_keys_fail_listing_them(tmp_path):
+    m = _model()
+    path = tmp_path / "m.pt"
+    save_model(m, path)
+    blob = read_model_file(path)
+    blob["state_dict"].pop("head.out.weight")
+    blob["state_dict"]["head.extra.weight"] = torch.zeros(3)
+    blob["weights_hash"] = ""
+    _write_blob(tmp_path / "bad.pt", blob)
+    with pytest.raises(InputError) as ei:
+        load_model(tmp_path / "bad.pt", verbose=False)
+    msg = str(ei.value)
+    assert "missing keys (1): head.out.weight" in msg and "unexpected keys (1): head.extra.weight" in msg
+
+
+def test_edited_weights_fail_hash_check(tmp_path):
+    m = _model()
+    path = tmp_path / "m.pt"
+    save_model(m, path)
+    blob = read_model_file(path)
+    blob["state_dict"]["head.out.bias"] = blob["state_dict"]["head.out.bias"] + 1
+    _write_blob(tmp_path / "edited.pt", blob)
+    with pytest.raises(InputError, match="weights hash"):
+        load_model(tmp_path / "edited.pt", verbose=False)
+
+
+def test_variant_needs_allow_random(capsys):
+    with pytest.raises(InputError, match="no trained weights exist"):
+        load_model("small")
+    m = load_model("small", allow_random=True)
+    assert isinstance(m, FeatureModel) and m.dim == 64
+    assert "RANDOM" in capsys.readouterr().err
+
+
+def test_bad_specs(tmp_path):
+    with pytest.raises(InputError, match="neither a model file nor a variant"):
+        load_model(tmp_path / "nope.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(InputError, match="cannot read"):
+        load_model(tmp_path / "junk.pt")
+    torch.save({"format": "other"}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="not a sufleca-feature-model"):
+        load_model(tmp_path / "other.pt")
+
+
+def test_registry_routes_to_load_model(tmp_path):
+    from sufleca.models.registry import load_featurizer
+    path = tmp_path / "m.pt"
+    h = save_model(_model(), path)
+    assert load_featurizer(str(path)).weights_hash == h
+
+
+def test_vit_variant_builds_tiny(monkeypatch):
+    pytest.importorskip("transformers")
+    from sufleca.models import encoders, feature_model
+    spec = encoders.ViTSpec("dinov2_reg", 32, 12, 4, 14, 56)
+    monkeypatch.setitem(encoders.VIT_SPECS, "tiny_vit", spec)
+    cfg = FeatureModelConfig(encoder="tiny_vit", input_size=56, dim=16, n_bins=5, hidden=16, noc_hidden=8)
+    m = feature_model.FeatureModel(cfg, with_noc_head=True)
+    out = m(torch.rand(1, 3, 56, 56))
+    assert out["descriptors"].shape == (1, 16, 16, 16) and out["noc_logits"].shape == (1, 15, 16, 16)
+    trainable = {n.split(".")[0] for n, p in m.named_parameters() if p.requires_grad}
+    assert trainable == {"head", "noc_head"}  # the encoder is frozen
+    blend = feature_model.FeatureModel(cfg.replace(blend=True))
+    assert blend(torch.rand(1, 3, 56, 56))["descriptors"].shape == (1, 48, 16, 16)
+
+
+def test_shipped_default_model():
+    if not default_model_path().is_file():
+        pytest.skip(f"the default model asset is not shipped yet ({default_model_path()})")
+    m = load_model(verbose=False)
+    assert m.noc_head is None
+    img = _image(120, 160)
+    d = m.featurize(img)
+    assert d.shape == (120, 160, m.dim)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1, atol=1e-4)
+    assert load_model("default", verbose=False).weights_hash == m.weights_hash
