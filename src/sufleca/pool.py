@@ -1,0 +1,337 @@
+"""Render pools: per CAD, the descriptors and CAD-frame points of its fixed views (METHOD §4).
+
+A pool holds, per view v: the descriptors of ``n_select_points`` FPS points of the visible surface
+(render selection), and ``n_match_points`` FPS points with their CAD-frame coordinates and
+descriptors (matching), padded to those sizes with per-view valid counts (a view may see fewer
+points), plus ``T_cam_from_cad`` of the view.
+
+Descriptors are quantised to float16 when the pool is built (so a pool saved, float16 on disk, and
+loaded again, float32 in memory, equals the built one exactly). Files are uncompressed ``.npz``
+(fast to load), written atomically (a temporary file in the same folder, then ``os.replace``), and
+carry a ``PoolKey``: the feature model's weights hash and input size, a hash of the pool settings
+(views, point counts, background seed), the mesh hash and the format version. ``load_pool`` refuses
+a file whose key differs from the expected one (``StaleCacheError`` naming what differs) and a
+corrupt or truncated one (``InputError``); ``PoolCache`` builds missing pools on first use.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import PoolConfig
+from .errors import InputError, StaleCacheError
+from .geometry.sampling import fps
+from .models.base import DenseFeaturizer, sample_feature_map
+from .render.mesh import Mesh, mesh_hash
+from .render.renderer import Renderer
+from .render.views import view_cameras
+from .types import Transform9D
+
+POOL_FORMAT_VERSION = 1
+# On disk (few members: each costs a zip entry and a header parse on load): "key" (JSON bytes),
+# "counts" (V,2) int32 (n_select, n_match), "desc" (V, n_sel + n_mat, D) float16 (selection rows
+# first), "match_xyz_cad" (V, n_mat, 3) float32, "T_cam_from_cad" (V,4,4) float64.
+_MEMBERS = ("key", "counts", "desc", "match_xyz_cad", "T_cam_from_cad")
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolKey:
+    """What a pool was built from; two pools are interchangeable only when their keys are equal."""
+
+    weights_hash: str
+    input_size: int
+    views_hash: str  # PoolConfig.config_hash(): views, n_select/n_match points, background seed
+    mesh_hash: str
+    version: int = POOL_FORMAT_VERSION
+
+    @classmethod
+    def for_build(cls, mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig) -> PoolKey:
+        return cls(str(featurizer.weights_hash), int(featurizer.input_size), cfg.config_hash(), mesh_hash(mesh))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PoolKey:
+        return cls(str(d["weights_hash"]), int(d["input_size"]), str(d["views_hash"]), str(d["mesh_hash"]),
+                   int(d["version"]))
+
+    def differences(self, other: PoolKey) -> list[str]:
+        """Human-readable list of what differs from ``other`` (empty when equal)."""
+        out = []
+        if self.weights_hash != other.weights_hash:
+            out.append(f"model weights hash {self.weights_hash} != {other.weights_hash}")
+        if self.input_size != other.input_size:
+            out.append(f"model input size {self.input_size} != {other.input_size}")
+        if self.views_hash != other.views_hash:
+            out.append(f"views/pool settings hash {self.views_hash} != {other.views_hash}")
+        if self.mesh_hash != other.mesh_hash:
+            out.append(f"mesh hash {self.mesh_hash} != {other.mesh_hash}")
+        if self.version != other.version:
+            out.append(f"format version {self.version} != {other.version}")
+        return out
+
+    def file_stem(self) -> str:
+        """``<mesh_hash>-<8 hex of the rest of the key>``: a cache file name for this key."""
+        rest = json.dumps([self.weights_hash, self.input_size, self.views_hash, self.version])
+        return f"{self.mesh_hash}-{hashlib.sha256(rest.encode()).hexdigest()[:8]}"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RenderPool:
+    """Per-view pool arrays of one CAD (V views, D descriptor channels).
+
+    select_desc: (V, n_sel, D) float32 unit rows (zero padding); n_select: (V,) int32 valid rows.
+    match_xyz_cad: (V, n_mat, 3) float32 CAD-frame points (NaN padding); match_desc: (V, n_mat, D)
+    float32 (zero padding); n_match: (V,) int32 valid rows. T_cam_from_cad: (V, 4, 4) float64 rigid.
+    """
+
+    key: PoolKey
+    select_desc: np.ndarray
+    n_select: np.ndarray
+    match_xyz_cad: np.ndarray
+    match_desc: np.ndarray
+    n_match: np.ndarray
+    T_cam_from_cad: np.ndarray
+
+    def __post_init__(self) -> None:
+        V = self.T_cam_from_cad.shape[0]
+        ok = (self.T_cam_from_cad.shape == (V, 4, 4) and self.select_desc.ndim == 3 and self.match_desc.ndim == 3
+              and self.select_desc.shape[0] == V and self.match_desc.shape[0] == V
+              and self.match_xyz_cad.shape == (V, self.match_desc.shape[1], 3)
+              and self.select_desc.shape[2] == self.match_desc.shape[2]
+              and self.n_select.shape == (V,) and self.n_match.shape == (V,)
+              and np.all(self.n_select >= 0) and np.all(self.n_select <= self.select_desc.shape[1])
+              and np.all(self.n_match >= 0) and np.all(self.n_match <= self.match_desc.shape[1]))
+        if not ok:
+            raise InputError("render pool: inconsistent array shapes or counts")
+
+    @property
+    def n_views(self) -> int:
+        return int(self.T_cam_from_cad.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.match_desc.shape[2])
+
+    def view(self, v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """View ``v``'s ``(select_desc (n_s,D), match_xyz_cad (n_m,3), match_desc (n_m,D))``, valid rows only."""
+        if not 0 <= v < self.n_views:
+            raise InputError(f"render pool: view {v} outside [0, {self.n_views})")
+        ns, nm = int(self.n_select[v]), int(self.n_match[v])
+        return self.select_desc[v, :ns], self.match_xyz_cad[v, :nm], self.match_desc[v, :nm]
+
+    def transform(self, v: int) -> Transform9D:
+        """``T_cam_from_cad`` of view ``v``."""
+        M = self.T_cam_from_cad[v]
+        return Transform9D.rigid(M[:3, :3], M[:3, 3])
+
+
+def _view_backgrounds(cfg: PoolConfig, n: int) -> np.ndarray:
+    """(n,3) uint8 random background colours, one per view, from ``cfg.background_seed``."""
+    return np.random.default_rng(cfg.background_seed).integers(0, 256, (n, 3), dtype=np.uint8)
+
+
+def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None,
+               renderer: Renderer | None = None) -> RenderPool:
+    """Render ``mesh``'s views, sample FPS points on each visible surface and featurise them.
+
+    Each view is rendered over a random background colour (``cfg.background_seed``); the visible
+    pixels' CAD-frame points (from the renderer's point map) are sampled by FPS (start point from
+    the same seed) to ``n_select_points`` and ``n_match_points``; descriptors are read from one
+    batched ``featurizer.feature_maps`` call over all views at those pixels. ``renderer`` (of the
+    views' size) is created when not given. A view seeing nothing gets zero valid points.
+    """
+    cfg = cfg or PoolConfig()
+    views = view_cameras(mesh, cfg.views)
+    size = cfg.views.size
+    if renderer is None:
+        renderer = Renderer(size, size)
+    elif (renderer.width, renderer.height) != (size, size):
+        raise InputError(f"build_pool: renderer is {renderer.width}x{renderer.height}, the views need {size}x{size}")
+    backgrounds = _view_backgrounds(cfg, len(views))
+    images, pixel_sets, xyz_sets = [], [], []
+    for view, bg in zip(views, backgrounds):
+        out = renderer.render(view.camera, [(mesh, view.T_cam_from_cad)], background=tuple(int(c) for c in bg),
+                              near=cfg.views.near, far=cfg.views.far)
+        vs, us = np.nonzero(out.instance == 1)
+        xyz = out.points_cad[vs, us].astype(np.float32)
+        mat = fps(xyz, cfg.n_match_points, seed=cfg.background_seed)
+        # FPS is greedy: with the same start point, the first k of a longer run are a k-point FPS
+        sel = mat[: cfg.n_select_points] if cfg.n_select_points <= cfg.n_match_points else \
+            fps(xyz, cfg.n_select_points, seed=cfg.background_seed)
+        pix = np.stack([us, vs], axis=1).astype(np.float32)
+        images.append(out.rgb)
+        pixel_sets.append((pix[sel], pix[mat]))
+        xyz_sets.append(xyz[mat])
+
+    V, D = len(views), int(featurizer.dim)
+    ns_max, nm_max = cfg.n_select_points, cfg.n_match_points
+    select_desc = np.zeros((V, ns_max, D), np.float32)
+    match_desc = np.zeros((V, nm_max, D), np.float32)
+    match_xyz = np.full((V, nm_max, 3), np.nan, np.float32)
+    n_select = np.zeros(V, np.int32)
+    n_match = np.zeros(V, np.int32)
+    with torch.no_grad():
+        fmaps = featurizer.feature_maps(np.stack(images))
+        for v, ((pix_s, pix_m), xyz) in enumerate(zip(pixel_sets, xyz_sets)):
+            n_select[v], n_match[v] = len(pix_s), len(pix_m)
+            if len(pix_s) + len(pix_m) == 0:
+                continue
+            desc = sample_feature_map(fmaps[v], np.concatenate([pix_s, pix_m]), size, size).cpu().numpy()
+            # quantise once, here, so that save -> load gives back exactly these values
+            desc = desc.astype(np.float16).astype(np.float32)
+            select_desc[v, : len(pix_s)] = desc[: len(pix_s)]
+            match_desc[v, : len(pix_m)] = desc[len(pix_s):]
+            match_xyz[v, : len(pix_m)] = xyz
+    T = np.stack([view.T_cam_from_cad.matrix() for view in views])
+    return RenderPool(PoolKey.for_build(mesh, featurizer, cfg), select_desc, n_select, match_xyz, match_desc,
+                      n_match, T)
+
+
+def _pool_arrays(pool: RenderPool) -> dict[str, np.ndarray]:
+    key_json = json.dumps(pool.key.to_dict(), sort_keys=True)
+    return {
+        "key": np.frombuffer(key_json.encode(), dtype=np.uint8),
+        "counts": np.stack([pool.n_select, pool.n_match], axis=1).astype(np.int32),
+        "desc": np.concatenate([pool.select_desc, pool.match_desc], axis=1).astype(np.float16),
+        "match_xyz_cad": pool.match_xyz_cad.astype(np.float32),
+        "T_cam_from_cad": pool.T_cam_from_cad.astype(np.float64),
+    }
+
+
+def save_pool(pool: RenderPool, path: str | os.PathLike) -> Path:
+    """Write ``pool`` to ``path`` (uncompressed .npz) atomically; returns the path.
+
+    The data goes to a temporary file in the same folder, is flushed to disk, then renamed over
+    ``path``: an interrupted write leaves either the old file or none, never a partial one.
+    """
+    p = Path(path)
+    if p.suffix != ".npz":
+        raise InputError(f"render pool file {str(p)!r}: must end in .npz")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **_pool_arrays(pool))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p
+
+
+def load_pool(path: str | os.PathLike, expected: PoolKey | None = None) -> RenderPool:
+    """Read a pool written by ``save_pool``.
+
+    Raises ``InputError`` for a missing, corrupt or truncated file, and ``StaleCacheError`` naming
+    what differs when ``expected`` is given and the file's key is not equal to it.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"render pool file {str(p)!r}: not found")
+    try:
+        with np.load(p, allow_pickle=False) as data:
+            missing = [k for k in _MEMBERS if k not in data.files]
+            if missing:
+                raise InputError(f"render pool file {str(p)!r}: missing arrays {missing} (not a pool file)")
+            arrays = {k: data[k] for k in _MEMBERS}
+        key = PoolKey.from_dict(json.loads(arrays["key"].tobytes().decode()))
+        counts, desc, xyz, T = arrays["counts"], arrays["desc"], arrays["match_xyz_cad"], arrays["T_cam_from_cad"]
+        n_sel = desc.shape[1] - xyz.shape[1]
+        if counts.ndim != 2 or counts.shape[1] != 2 or desc.ndim != 3 or n_sel < 0:
+            raise ValueError(f"array shapes counts {counts.shape}, desc {desc.shape}, xyz {xyz.shape}")
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, TypeError, json.JSONDecodeError,
+            UnicodeDecodeError) as exc:
+        raise InputError(f"render pool file {str(p)!r}: corrupt or truncated ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if expected is not None and key != expected:
+        diffs = key.differences(expected)
+        raise StaleCacheError(f"render pool file {str(p)!r} is stale (file vs expected: {'; '.join(diffs)}); "
+                              f"rebuild it")
+    if key.version != POOL_FORMAT_VERSION:
+        raise StaleCacheError(f"render pool file {str(p)!r}: format version {key.version}, this build reads "
+                              f"{POOL_FORMAT_VERSION}; rebuild it")
+    desc32 = torch.from_numpy(np.ascontiguousarray(desc)).float().numpy()  # ~10x numpy's f16 -> f32
+    try:
+        return RenderPool(key=key, select_desc=desc32[:, :n_sel], n_select=counts[:, 0].astype(np.int32),
+                          match_xyz_cad=xyz.astype(np.float32, copy=False), match_desc=desc32[:, n_sel:],
+                          n_match=counts[:, 1].astype(np.int32),
+                          T_cam_from_cad=T.astype(np.float64, copy=False))
+    except InputError as exc:
+        raise InputError(f"render pool file {str(p)!r}: {exc}") from None
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/sufleca/pools``, or ``~/.cache/sufleca/pools`` (read at call time)."""
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base) if base else Path.home() / ".cache") / "sufleca" / "pools"
+
+
+class PoolCache:
+    """Render pools of one featuriser and pool config, on disk under ``root`` and in memory.
+
+    ``get(mesh)`` returns the pool, building and saving it on first use. Files are named
+    ``<mesh_hash>-<hash of the rest of the key>.npz``, so pools of other models or settings sit
+    beside each other; a file whose stored key disagrees with its name is refused
+    (``StaleCacheError``), a corrupt one is rebuilt with a warning. Up to ``max_in_memory`` loaded
+    pools are kept in memory (least recently used out first).
+    """
+
+    def __init__(self, root: str | os.PathLike, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None,
+                 renderer: Renderer | None = None, max_in_memory: int = 32) -> None:
+        self.root = Path(root)
+        self.featurizer = featurizer
+        self.cfg = cfg or PoolConfig()
+        self._renderer = renderer
+        self.max_in_memory = int(max_in_memory)
+        self._memory: collections.OrderedDict[PoolKey, RenderPool] = collections.OrderedDict()
+        self.n_built = 0
+
+    def key(self, mesh: Mesh) -> PoolKey:
+        return PoolKey.for_build(mesh, self.featurizer, self.cfg)
+
+    def path(self, mesh: Mesh) -> Path:
+        return self.root / f"{self.key(mesh).file_stem()}.npz"
+
+    def get(self, mesh: Mesh) -> RenderPool:
+        key = self.key(mesh)
+        pool = self._memory.get(key)
+        if pool is not None:
+            self._memory.move_to_end(key)
+            return pool
+        path = self.root / f"{key.file_stem()}.npz"
+        pool = None
+        if path.is_file():
+            try:
+                pool = load_pool(path, expected=key)
+            except InputError as exc:  # corrupt or truncated (a StaleCacheError propagates)
+                warnings.warn(f"{exc}; rebuilding it", stacklevel=2)
+        if pool is None:
+            if self._renderer is None:
+                size = self.cfg.views.size
+                self._renderer = Renderer(size, size)
+            pool = build_pool(mesh, self.featurizer, self.cfg, self._renderer)
+            save_pool(pool, path)
+            self.n_built += 1
+        self._memory[key] = pool
+        while len(self._memory) > self.max_in_memory:
+            self._memory.popitem(last=False)
+        return pool

@@ -1,0 +1,201 @@
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+from sufleca.config import PoolConfig, ViewsConfig
+from sufleca.errors import InputError, StaleCacheError
+from sufleca.geometry.sampling import fps
+from sufleca.models.random_features import RandomProjectionFeaturizer
+from sufleca.pool import (
+    POOL_FORMAT_VERSION,
+    PoolCache,
+    PoolKey,
+    RenderPool,
+    build_pool,
+    default_cache_dir,
+    load_pool,
+    save_pool,
+)
+from sufleca.render.mesh import Mesh, mesh_hash
+from sufleca.render.renderer import Renderer
+from sufleca.render.views import view_cameras
+
+CFG = PoolConfig(views=ViewsConfig(size=96), n_select_points=64, n_match_points=256)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    return Renderer(96, 96)
+
+
+@pytest.fixture(scope="module")
+def featurizer():
+    return RandomProjectionFeaturizer(input_size=48, dim=16)
+
+
+def coloured_box(extents=(0.5, 0.8, 0.3), seed=0) -> Mesh:
+    b = trimesh.creation.box(extents).subdivide().subdivide()
+    colours = np.random.default_rng(seed).integers(0, 256, (len(b.vertices), 3), dtype=np.uint8)
+    return Mesh(b.vertices, b.faces, vertex_colors=colours, name="cbox")
+
+
+@pytest.fixture(scope="module")
+def pool(featurizer, renderer):
+    return build_pool(coloured_box(), featurizer, CFG, renderer)
+
+
+def assert_pools_equal(a: RenderPool, b: RenderPool):
+    assert a.key == b.key
+    for name in ("select_desc", "n_select", "match_xyz_cad", "match_desc", "n_match", "T_cam_from_cad"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def test_build_pool_points_descriptors_and_poses(pool, featurizer, renderer):
+    mesh = coloured_box()
+    assert pool.n_views == 6 and pool.dim == 16
+    assert pool.select_desc.shape == (6, 64, 16) and pool.match_desc.shape == (6, 256, 16)
+    assert pool.select_desc.dtype == np.float32 and pool.match_xyz_cad.dtype == np.float32
+    np.testing.assert_array_equal(pool.n_select, 64)
+    np.testing.assert_array_equal(pool.n_match, 256)
+    assert pool.key == PoolKey(featurizer.weights_hash, 48, CFG.config_hash(), mesh_hash(mesh), POOL_FORMAT_VERSION)
+    half = np.array([0.25, 0.4, 0.15])
+    views = view_cameras(mesh, CFG.views)
+    for v, view in enumerate(views):
+        sel, xyz, desc = pool.view(v)
+        np.testing.assert_allclose(pool.T_cam_from_cad[v], view.T_cam_from_cad.matrix())
+        # matching points lie on the box surface and on the side facing the camera
+        assert np.abs(np.abs(xyz) - half).min(axis=1).max() < 1e-4
+        X_cam = view.T_cam_from_cad.apply(xyz)
+        assert np.all(X_cam[:, 2] > 0)
+        np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1, atol=2e-3)
+        # descriptors are the featuriser's at the points' pixels in this view's render
+        bg = tuple(int(c) for c in np.random.default_rng(CFG.background_seed).integers(0, 256, (6, 3), dtype=np.uint8)[v])
+        out = renderer.render(view.camera, [(mesh, view.T_cam_from_cad)], background=bg)
+        uv = X_cam[:, :2] / X_cam[:, 2:] * [view.camera.fx, view.camera.fy] + [view.camera.cx, view.camera.cy]
+        want = featurizer.featurize_points(out.rgb, np.rint(uv))
+        np.testing.assert_allclose(desc, want, atol=2e-3)
+        # selection points are the first FPS points of the same run: their descriptors lead the match ones
+        np.testing.assert_array_equal(sel, desc[:64])
+        # FPS spread: the 256 points cover the visible surface far better than 256 neighbours would
+        vis = out.points_cad[out.mask]
+        d = np.min(np.linalg.norm(vis[::7, None] - xyz[None], axis=2), axis=1)
+        assert d.max() < 0.15
+
+
+def test_fps_prefix_property_the_pool_relies_on():
+    pts = np.random.default_rng(0).normal(size=(3000, 3))
+    np.testing.assert_array_equal(fps(pts, 64, seed=3), fps(pts, 256, seed=3)[:64])
+
+
+def test_views_seeing_few_points_are_padded_with_counts(featurizer):
+    cfg = PoolConfig(views=ViewsConfig(size=16), n_select_points=64, n_match_points=512)
+    p = build_pool(coloured_box(), featurizer, cfg, Renderer(16, 16))
+    assert np.all(p.n_match < 512) and np.all(p.n_match > 10)
+    np.testing.assert_array_equal(p.n_select, np.minimum(64, p.n_match))
+    for v in range(p.n_views):
+        sel, xyz, desc = p.view(v)
+        assert len(xyz) == len(desc) == p.n_match[v] and len(sel) == p.n_select[v]
+        assert np.isfinite(xyz).all() and np.isnan(p.match_xyz_cad[v, p.n_match[v]:]).all()
+        assert np.all(p.match_desc[v, p.n_match[v]:] == 0)
+    with pytest.raises(InputError, match="view 6"):
+        p.view(6)
+
+
+def test_round_trip_is_exact(pool, tmp_path):
+    path = save_pool(pool, tmp_path / "p.npz")
+    assert_pools_equal(load_pool(path, expected=pool.key), pool)
+    assert_pools_equal(load_pool(path), pool)
+    assert [f.name for f in tmp_path.iterdir()] == ["p.npz"]
+
+
+def test_stale_keys_are_refused_naming_the_difference(pool, tmp_path):
+    path = save_pool(pool, tmp_path / "p.npz")
+    k = pool.key
+    other_model = RandomProjectionFeaturizer(input_size=48, dim=16, seed=1)
+    cases = {
+        "model weights": PoolKey(other_model.weights_hash, k.input_size, k.views_hash, k.mesh_hash),
+        "input size": PoolKey(k.weights_hash, 64, k.views_hash, k.mesh_hash),
+        "views": PoolKey(k.weights_hash, k.input_size, CFG.replace(views=ViewsConfig(size=96, fov_y_deg=50.0))
+                         .config_hash(), k.mesh_hash),
+        "mesh": PoolKey(k.weights_hash, k.input_size, k.views_hash, mesh_hash(coloured_box(seed=1))),
+        "version": PoolKey(k.weights_hash, k.input_size, k.views_hash, k.mesh_hash, POOL_FORMAT_VERSION + 1),
+    }
+    for what, expected in cases.items():
+        with pytest.raises(StaleCacheError, match=what):
+            load_pool(path, expected=expected)
+    assert CFG.replace(n_match_points=128).config_hash() != k.views_hash
+
+
+def test_interrupted_write_leaves_no_loadable_partial_file(pool, tmp_path, monkeypatch):
+    import sufleca.pool as pool_mod
+
+    target = tmp_path / "p.npz"
+    real_savez = np.savez
+
+    def savez_then_crash(f, **arrays):
+        real_savez(f, **arrays)
+        f.truncate(f.tell() // 2)
+        raise KeyboardInterrupt  # e.g. Ctrl-C in the middle of writing
+
+    monkeypatch.setattr(pool_mod.np, "savez", savez_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_pool(pool, target)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(pool_mod.np, "savez", real_savez)
+    save_pool(pool, target)
+    good = target.read_bytes()
+    monkeypatch.setattr(pool_mod.np, "savez", savez_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_pool(pool, target)
+    assert target.read_bytes() == good and list(tmp_path.iterdir()) == [target]  # old file intact
+    # files cut short or garbled by other means are refused with one line
+    for n in (10, len(good) // 2, len(good) - 5):
+        bad = tmp_path / f"cut{n}.npz"
+        bad.write_bytes(good[:n])
+        with pytest.raises(InputError, match="corrupt or truncated") as info:
+            load_pool(bad)
+        assert "\n" not in str(info.value)
+    monkeypatch.setattr(pool_mod.np, "savez", real_savez)
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(InputError, match="not a pool file"):
+        load_pool(tmp_path / "other.npz")
+    with pytest.raises(InputError, match="not found"):
+        load_pool(tmp_path / "missing.npz")
+
+
+def test_pool_cache_builds_once_and_keys_files(featurizer, renderer, tmp_path):
+    mesh = coloured_box()
+    cache = PoolCache(tmp_path, featurizer, CFG, renderer)
+    a = cache.get(mesh)
+    assert cache.n_built == 1 and cache.get(mesh) is a
+    files = list(tmp_path.glob("*.npz"))
+    assert len(files) == 1 and files[0].name.startswith(mesh_hash(mesh))
+    fresh = PoolCache(tmp_path, featurizer, CFG, renderer)  # a new process: reads the file
+    assert_pools_equal(fresh.get(mesh), a)
+    assert fresh.n_built == 0
+    other = PoolCache(tmp_path, RandomProjectionFeaturizer(input_size=48, dim=16, seed=2), CFG, renderer)
+    other.get(mesh)
+    assert other.n_built == 1 and len(list(tmp_path.glob("*.npz"))) == 2
+    # a corrupt cache file is rebuilt, with a warning
+    files[0].write_bytes(b"garbage")
+    again = PoolCache(tmp_path, featurizer, CFG, renderer)
+    with pytest.warns(UserWarning, match="corrupt"):
+        assert_pools_equal(again.get(mesh), a)
+    assert again.n_built == 1
+    # a file whose key disagrees with its name is refused, never reused
+    save_pool(other.get(mesh), files[0])
+    with pytest.raises(StaleCacheError, match="model weights"):
+        PoolCache(tmp_path, featurizer, CFG, renderer).get(mesh)
+
+
+def test_default_cache_dir_reads_environment_at_call_time(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "sufleca" / "pools"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "sufleca" / "pools"
+    assert os.fspath(default_cache_dir()).endswith(os.path.join(".cache", "sufleca", "pools"))
