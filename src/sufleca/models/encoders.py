@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import pickle
+import struct
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,7 +33,8 @@ from torch import nn
 from ..errors import InputError
 
 # what torch.load raises on a corrupt, truncated or refused (non-weights-only) file
-TORCH_LOAD_ERRORS = (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile)
+TORCH_LOAD_ERRORS = (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, struct.error,
+                     zipfile.BadZipFile)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
