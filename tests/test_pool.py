@@ -199,3 +199,59 @@ def test_default_cache_dir_reads_environment_at_call_time(monkeypatch, tmp_path)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     assert default_cache_dir() == tmp_path / "home" / ".cache" / "sufleca" / "pools"
     assert os.fspath(default_cache_dir()).endswith(os.path.join(".cache", "sufleca", "pools"))
+
+
+def _cli_meshes(tmp_path):
+    from sufleca.render.mesh import save_mesh
+
+    paths = []
+    for i, ext in enumerate((".ply", ".glb")):
+        p = tmp_path / f"cad{i}{ext}"
+        save_mesh(coloured_box(extents=(0.4 + 0.2 * i, 0.5, 0.3), seed=i), p)
+        paths.append(p)
+    return paths
+
+
+def _check_cli_output(out, paths, capsys_text):
+    import json
+
+    index = json.loads((out / "index.json").read_text())
+    assert set(index["pools"]) == {str(p.resolve()) for p in paths}
+    feat = RandomProjectionFeaturizer()
+    for p in paths:
+        entry = index["pools"][str(p.resolve())]
+        pool = load_pool(out / entry["pool"], expected=PoolKey.from_dict(entry["key"]))
+        assert pool.key.weights_hash == feat.weights_hash and pool.n_views == 6
+        assert entry["n_match"] == pool.n_match.tolist()
+        assert p.name in capsys_text
+
+
+def test_cli_pool_build_writes_pools_and_index(tmp_path, capsys):
+    from sufleca.cli import main
+    from sufleca.render.mesh import load_mesh
+
+    paths = _cli_meshes(tmp_path)
+    out = tmp_path / "pools"
+    assert main(["pool", "build", *map(str, paths), "--out", str(out), "--model", "random"]) == 0
+    _check_cli_output(out, paths, capsys.readouterr().out)
+    # the output folder works as a PoolCache: nothing is rebuilt
+    cache = PoolCache(out, RandomProjectionFeaturizer())
+    cache.get(load_mesh(paths[0]))
+    assert cache.n_built == 0
+    # invalid input: exit 2 with one line, no traceback
+    assert main(["pool", "build", str(tmp_path / "missing.obj"), "--out", str(out), "--model", "random"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.obj" in err[0] and "not found" in err[0]
+    (tmp_path / "broken.glb").write_bytes(b"junk" * 20)
+    assert main(["pool", "build", str(tmp_path / "broken.glb"), "--out", str(out), "--model", "random"]) == 2
+    assert "broken.glb" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_pool_build_with_worker_processes(tmp_path, capsys):
+    from sufleca.cli import main
+
+    paths = _cli_meshes(tmp_path)
+    out = tmp_path / "pools"
+    assert main(["pool", "build", *map(str, paths), "--out", str(out), "--model", "random", "--workers", "2"]) == 0
+    _check_cli_output(out, paths, capsys.readouterr().out)
