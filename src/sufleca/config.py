@@ -182,6 +182,8 @@ class RansacConfig(ConfigBase):
     use_weights: bool = True  # weight the refit by the match similarities
     batch_size: int = 256  # hypotheses evaluated per vectorised batch
     seed: int = 0
+    degeneracy_tol: float = 0.01  # reject samples whose centred source/target singular-value ratio is below
+    max_refit_rounds: int = 10  # refit / re-collect inliers at most this often (stops when stable)
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -200,6 +202,8 @@ class RansacConfig(ConfigBase):
                "must be in (0, max_scale)")
         _check(self.max_aspect > 1, n, "max_aspect", self.max_aspect, "must be > 1")
         _check(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
+        _check(0 <= self.degeneracy_tol < 1, n, "degeneracy_tol", self.degeneracy_tol, "must be in [0, 1)")
+        _check(self.max_refit_rounds >= 1, n, "max_refit_rounds", self.max_refit_rounds, "must be >= 1")
 
 
 # METHOD §4: the six fixed views (degrees).

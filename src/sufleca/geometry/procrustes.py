@@ -1,0 +1,553 @@
+"""Procrustes solvers for 3D-3D correspondences: similarity (Umeyama) and anisotropic 9D.
+
+Vector convention everywhere in this module: ``q ≈ R diag(s) p + t`` with ``p`` (N,3) the source
+points in the CAD frame (``p_cad``), ``q`` (N,3) the target points in the camera frame (``q_cam``),
+``R`` (3,3) a rotation, ``s`` (3,) per-axis scales > 0 and ``t`` (3,) metres. The result is a
+``Transform9D`` named ``T_cam_from_cad`` by the callers.
+
+Solvers
+- ``umeyama``: weighted least-squares similarity (isotropic scale) or rigid transform, closed form
+  (Umeyama, "Least-squares estimation of transformation parameters between two point patterns",
+  TPAMI 1991), reflection fixed.
+- ``fit_anisotropic`` / ``fit_anisotropic_batch``: the linear 9D solver of METHOD §5.10, used as
+  the minimal solver of the RANSAC (>= 4 points): the least-squares linear map
+  ``A = (Q Pᵀ)(P Pᵀ)⁻¹`` of the centred points, ``R`` the rotation of A's polar decomposition
+  (reflection fixed), ``s_k = Σ_i (Rᵀ q_i)_k p_ik / Σ_i p_ik²`` and ``t = q̄ − R S p̄``. It is exact on
+  noise-free data and a good, but not optimal, estimate on noisy data.
+- ``refit_anisotropic``: the weighted least-squares optimum ``min Σ w_i ‖q_i − R S p_i − t‖²`` by
+  block-coordinate descent followed by Levenberg–Marquardt on SO(3) × R³ (translation eliminated
+  in closed form).
+
+The numerical kernels are numba-compiled (``cache=True``: the first call in a fresh install
+compiles them once, a few seconds; later processes load the cache).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+from ..types import Transform9D
+
+# Numerical degeneracy of the single-problem solvers: a centred point set whose thinnest direction
+# is below this fraction of its widest (ratio of singular values) is treated as coplanar/collinear.
+DEFAULT_DEGENERACY_TOL = 1e-6
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernels (3x3 linear algebra without LAPACK calls, so that a batch costs ~1 µs / problem)
+# ---------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True)
+def _sym_eig3(a, lam, V):
+    """Eigen-decomposition of the symmetric 3x3 ``a`` (overwritten) by cyclic Jacobi rotations.
+
+    Writes eigenvalues into ``lam`` (3,) sorted descending and unit eigenvectors into the columns of
+    ``V`` (3,3), so that ``a_in = V diag(lam) Vᵀ``.
+    """
+    for i in range(3):
+        for j in range(3):
+            V[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(50):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if off <= 1e-34 * diag or off < 1e-300:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if abs(apq) < 1e-300:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                if abs(theta) > 1e150:
+                    tt = 0.5 / theta
+                else:
+                    tt = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                    if theta < 0.0:
+                        tt = -tt
+                c = 1.0 / math.sqrt(tt * tt + 1.0)
+                sn = tt * c
+                a[p, p] -= tt * apq
+                a[q, q] += tt * apq
+                a[p, q] = 0.0
+                a[q, p] = 0.0
+                r = 3 - p - q  # the remaining index
+                arp = a[r, p]
+                arq = a[r, q]
+                a[r, p] = c * arp - sn * arq
+                a[p, r] = a[r, p]
+                a[r, q] = sn * arp + c * arq
+                a[q, r] = a[r, q]
+                for k in range(3):
+                    vkp = V[k, p]
+                    vkq = V[k, q]
+                    V[k, p] = c * vkp - sn * vkq
+                    V[k, q] = sn * vkp + c * vkq
+    for i in range(3):
+        lam[i] = a[i, i]
+    # sort descending (3 elements: insertion sort, swapping eigenvector columns)
+    for i in range(1, 3):
+        j = i
+        while j > 0 and lam[j] > lam[j - 1]:
+            tmp = lam[j]
+            lam[j] = lam[j - 1]
+            lam[j - 1] = tmp
+            for k in range(3):
+                tv = V[k, j]
+                V[k, j] = V[k, j - 1]
+                V[k, j - 1] = tv
+            j -= 1
+
+
+@numba.njit(cache=True)
+def _sym_eigvals3_ratio(a):
+    """Smallest over largest eigenvalue of the symmetric PSD 3x3 ``a`` (closed form, Smith 1961).
+
+    Absolute accuracy ~1e-15 of the largest eigenvalue: enough for degeneracy tests with
+    tolerances on the eigenvalue ratio above ~1e-13. Returns 0 for the zero matrix.
+    """
+    p1 = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+    qm = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    d0 = a[0, 0] - qm
+    d1 = a[1, 1] - qm
+    d2 = a[2, 2] - qm
+    p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1
+    if not (qm > 0.0):
+        return 0.0
+    if p2 <= 1e-30 * qm * qm:
+        return 1.0
+    pp = math.sqrt(p2 / 6.0)
+    b00 = d0 / pp
+    b11 = d1 / pp
+    b22 = d2 / pp
+    b01 = a[0, 1] / pp
+    b02 = a[0, 2] / pp
+    b12 = a[1, 2] / pp
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+               + b02 * (b01 * b12 - b11 * b02))
+    if r <= -1.0:
+        phi = math.pi / 3.0
+    elif r >= 1.0:
+        phi = 0.0
+    else:
+        phi = math.acos(r) / 3.0
+    lmax = qm + 2.0 * pp * math.cos(phi)
+    lmin = qm + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    lmin = max(lmin, 0.0)
+    return lmin / lmax
+
+
+@numba.njit(cache=True)
+def _det3(a):
+    return (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+            - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+            + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+
+
+@numba.njit(cache=True)
+def _inv_transpose3(a, out):
+    """``out = a⁻ᵀ`` (cofactor matrix / det); returns False when ``a`` is singular."""
+    d = _det3(a)
+    if d == 0.0 or not math.isfinite(d):
+        return False
+    out[0, 0] = (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) / d
+    out[0, 1] = -(a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0]) / d
+    out[0, 2] = (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]) / d
+    out[1, 0] = -(a[0, 1] * a[2, 2] - a[0, 2] * a[2, 1]) / d
+    out[1, 1] = (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) / d
+    out[1, 2] = -(a[0, 0] * a[2, 1] - a[0, 1] * a[2, 0]) / d
+    out[2, 0] = (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) / d
+    out[2, 1] = -(a[0, 0] * a[1, 2] - a[0, 2] * a[1, 0]) / d
+    out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / d
+    return True
+
+
+@numba.njit(cache=True)
+def _polar_rotation(A, tol, R, G, lam, V, T):
+    """Rotation of the polar decomposition of ``A`` (3,3), reflection fixed, into ``R``.
+
+    With ``A = U Σ Vᵀ`` (σ1 >= σ2 >= σ3) the closest rotation is ``U diag(1, 1, d) Vᵀ``,
+    ``d = sign(det A)``, computed as ``A V diag(1/σ1, 1/σ2, d/σ3) Vᵀ`` from the eigen-decomposition of
+    ``AᵀA``; one Newton step ``(R + R⁻ᵀ)/2`` polishes the orthogonality. Returns False when
+    ``σ3 <= tol σ1`` (A numerically singular). ``G``, ``lam``, ``V``, ``T`` are scratch.
+    """
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += A[k, i] * A[k, j]
+            G[i, j] = acc
+    _sym_eig3(G, lam, V)
+    if not (lam[0] > 0.0) or not math.isfinite(lam[0]):
+        return False
+    if lam[2] <= tol * tol * lam[0]:
+        return False
+    d = 1.0 if _det3(A) > 0.0 else -1.0
+    f0 = 1.0 / math.sqrt(lam[0])
+    f1 = 1.0 / math.sqrt(lam[1])
+    f2 = d / math.sqrt(lam[2])
+    # T = V diag(f) Vᵀ ; R = A T
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = V[i, 0] * f0 * V[j, 0] + V[i, 1] * f1 * V[j, 1] + V[i, 2] * f2 * V[j, 2]
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = A[i, 0] * T[0, j] + A[i, 1] * T[1, j] + A[i, 2] * T[2, j]
+    if not _inv_transpose3(R, T):
+        return False
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = 0.5 * (R[i, j] + T[i, j])
+    return True
+
+
+@numba.njit(cache=True)
+def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
+    """Weighted linear 9D solver for B problems: P, Q (B,m,3), W (B,m) -> R (B,3,3), s, t (B,3)."""
+    B = P.shape[0]
+    m = P.shape[1]
+    C = np.empty((3, 3))
+    CQ = np.empty((3, 3))
+    M = np.empty((3, 3))
+    Ci = np.empty((3, 3))
+    A = np.empty((3, 3))
+    G = np.empty((3, 3))
+    V = np.empty((3, 3))
+    T = np.empty((3, 3))
+    Rb = np.empty((3, 3))
+    lam = np.empty(3)
+    pbar = np.empty(3)
+    qbar = np.empty(3)
+    for b in range(B):
+        valid_out[b] = False
+        for i in range(3):
+            s_out[b, i] = np.nan
+            t_out[b, i] = np.nan
+            for j in range(3):
+                R_out[b, i, j] = np.nan
+        sw = 0.0
+        npos = 0
+        finite = True
+        for i in range(3):
+            pbar[i] = 0.0
+            qbar[i] = 0.0
+        for k in range(m):
+            w = W[b, k]
+            if not math.isfinite(w) or w < 0.0:
+                finite = False
+                break
+            if w > 0.0:
+                npos += 1
+            sw += w
+            for i in range(3):
+                pi = P[b, k, i]
+                qi = Q[b, k, i]
+                if not (math.isfinite(pi) and math.isfinite(qi)):
+                    finite = False
+                pbar[i] += w * pi
+                qbar[i] += w * qi
+        if not finite or npos < 4 or not (sw > 0.0):
+            continue
+        for i in range(3):
+            pbar[i] /= sw
+            qbar[i] /= sw
+            for j in range(3):
+                C[i, j] = 0.0
+                CQ[i, j] = 0.0
+                M[i, j] = 0.0
+        for k in range(m):
+            w = W[b, k]
+            for i in range(3):
+                pi = P[b, k, i] - pbar[i]
+                qi = Q[b, k, i] - qbar[i]
+                for j in range(3):
+                    pj = P[b, k, j] - pbar[j]
+                    qj = Q[b, k, j] - qbar[j]
+                    C[i, j] += w * pi * pj
+                    CQ[i, j] += w * qi * qj
+                    M[i, j] += w * qi * pj
+        # degeneracy of the source and target sets (collinear / coplanar within tol)
+        if _sym_eigvals3_ratio(C) <= tol * tol or _sym_eigvals3_ratio(CQ) <= tol * tol:
+            continue
+        # A = M C⁻¹ (C symmetric, so C⁻¹ = C⁻ᵀ)
+        if not _inv_transpose3(C, Ci):
+            continue
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = M[i, 0] * Ci[0, j] + M[i, 1] * Ci[1, j] + M[i, 2] * Ci[2, j]
+        if not _polar_rotation(A, tol, Rb, G, lam, V, T):
+            continue
+        ok = True
+        for kk in range(3):
+            # s_k = (Rᵀ M)_kk / C_kk
+            num = Rb[0, kk] * M[0, kk] + Rb[1, kk] * M[1, kk] + Rb[2, kk] * M[2, kk]
+            sk = num / C[kk, kk]
+            if not (sk > 0.0) or not math.isfinite(sk):
+                ok = False
+            s_out[b, kk] = sk
+        if not ok:
+            continue
+        for i in range(3):
+            acc = qbar[i]
+            for j in range(3):
+                R_out[b, i, j] = Rb[i, j]
+                acc -= Rb[i, j] * s_out[b, j] * pbar[j]
+            t_out[b, i] = acc
+        valid_out[b] = True
+
+
+# ---------------------------------------------------------------------------------------------
+# input checks
+# ---------------------------------------------------------------------------------------------
+
+def _points_pair(p: np.ndarray, q: np.ndarray, w: np.ndarray | None, *, finite: bool = True):
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"p_cad: expected shape Nx3, got {p.shape}")
+    if q.shape != p.shape:
+        raise InputError(f"q_cam: expected shape {p.shape} like p_cad, got {q.shape}")
+    if w is None:
+        w = np.ones(p.shape[0])
+    else:
+        w = np.asarray(w, dtype=np.float64)
+        if w.shape != (p.shape[0],):
+            raise InputError(f"weights: expected shape ({p.shape[0]},), got {w.shape}")
+    if finite:
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+            raise InputError("p_cad/q_cam: contain NaN or inf")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise InputError("weights: must be finite and >= 0")
+    return p, q, w
+
+
+# ---------------------------------------------------------------------------------------------
+# public solvers
+# ---------------------------------------------------------------------------------------------
+
+def umeyama(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
+            with_scale: bool = True) -> Transform9D:
+    """Weighted least-squares similarity ``q ≈ c R p + t`` (Umeyama 1991), reflection fixed.
+
+    p: (N,3) source points, CAD frame; q: (N,3) target points, camera frame; w: (N,) weights >= 0
+    (None: all 1). Minimises ``Σ w_i ‖q_i − c R p_i − t‖²`` over a rotation R, a scale c > 0
+    (``with_scale=False``: c = 1, the rigid Kabsch solution) and t. Returns
+    ``Transform9D(R, t, s=(c, c, c))`` with convention ``q ≈ R diag(s) p + t``.
+
+    Raises InputError on bad shapes, NaN/inf, negative weights, fewer than 3 points with positive
+    weight, or source points that all coincide.
+    """
+    p, q, w = _points_pair(p, q, w)
+    if np.count_nonzero(w > 0) < 3:
+        raise InputError("umeyama: needs at least 3 points with positive weight")
+    sw = w.sum()
+    mu_p = w @ p / sw
+    mu_q = w @ q / sw
+    pc = p - mu_p
+    qc = q - mu_q
+    var_p = float(w @ np.einsum("ij,ij->i", pc, pc)) / sw
+    if not var_p > 0:
+        raise InputError("umeyama: source points all coincide")
+    Sigma = (qc * w[:, None]).T @ pc / sw  # Σ w q̃ p̃ᵀ / Σ w
+    U, D, Vt = np.linalg.svd(Sigma)
+    E = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        E[2] = -1.0
+    R = (U * E) @ Vt
+    c = float(D @ E) / var_p if with_scale else 1.0
+    if not c > 0:
+        raise InputError("umeyama: degenerate configuration (non-positive scale)")
+    t = mu_q - c * (R @ mu_p)
+    return Transform9D(R, t, np.full(3, c))
+
+
+def fit_anisotropic_batch(P: np.ndarray, Q: np.ndarray, tol: float = DEFAULT_DEGENERACY_TOL
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Linear 9D solver (METHOD §5.10) for B problems of m >= 4 correspondences each.
+
+    P: (B,m,3) source points (CAD frame); Q: (B,m,3) target points (camera frame); convention
+    ``Q[b] ≈ R[b] diag(s[b]) P[b] + t[b]``. Returns ``R (B,3,3), s (B,3), t (B,3), valid (B,) bool``;
+    rows with ``valid = False`` (fewer than 4 points, NaN/inf, source or target set collinear or
+    coplanar, i.e. singular-value ratio of the centred set <= ``tol``, a non-positive scale) hold NaN.
+    """
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    Q = np.ascontiguousarray(Q, dtype=np.float64)
+    if P.ndim != 3 or P.shape[2] != 3:
+        raise InputError(f"P: expected shape Bxmx3, got {P.shape}")
+    if Q.shape != P.shape:
+        raise InputError(f"Q: expected shape {P.shape} like P, got {Q.shape}")
+    B, m = P.shape[:2]
+    R = np.empty((B, 3, 3))
+    s = np.empty((B, 3))
+    t = np.empty((B, 3))
+    valid = np.zeros(B, dtype=np.bool_)
+    if B:
+        _aniso_batch_kernel(P, Q, np.ones((B, m)), float(tol), R, s, t, valid)
+    return R, s, t, valid
+
+
+def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
+                    tol: float = DEFAULT_DEGENERACY_TOL) -> Transform9D | None:
+    """Weighted linear 9D solver (METHOD §5.10): ``q ≈ R diag(s) p + t`` from >= 4 points.
+
+    p: (N,3) source points, CAD frame; q: (N,3) target points, camera frame; w: (N,) weights >= 0
+    (None: all 1). On the weighted-centred points ``p̃, q̃``: ``A = (Σ w q̃ p̃ᵀ)(Σ w p̃ p̃ᵀ)⁻¹``;
+    R = the rotation of A's polar decomposition (SVD, reflection fixed);
+    ``s_k = Σ w (Rᵀ q̃)_k p̃_k / Σ w p̃_k²``; ``t = q̄ − R diag(s) p̄``. Exact on noise-free data.
+
+    Returns None for degenerate input: fewer than 4 points with positive weight, NaN/inf, negative
+    weights, collinear or coplanar source or target points (singular-value ratio <= ``tol``), or a
+    non-positive scale. Raises InputError only for wrong shapes.
+    """
+    p, q, w = _points_pair(p, q, w, finite=False)
+    if p.shape[0] < 4:
+        return None
+    R, s, t, valid = np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 3)), np.zeros(1, np.bool_)
+    _aniso_batch_kernel(np.ascontiguousarray(p[None]), np.ascontiguousarray(q[None]),
+                        np.ascontiguousarray(w[None]), float(tol), R, s, t, valid)
+    if not valid[0]:
+        return None
+    return Transform9D(R[0], t[0], s[0])
+
+
+def _skew_batch(u: np.ndarray) -> np.ndarray:
+    """(N,3) -> (N,3,3) cross-product matrices ``[u]_×``."""
+    K = np.zeros(u.shape[:-1] + (3, 3))
+    K[..., 0, 1] = -u[..., 2]
+    K[..., 0, 2] = u[..., 1]
+    K[..., 1, 0] = u[..., 2]
+    K[..., 1, 2] = -u[..., 0]
+    K[..., 2, 0] = -u[..., 1]
+    K[..., 2, 1] = u[..., 0]
+    return K
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle vector (3,) -> rotation (3,3)."""
+    th = float(np.linalg.norm(w))
+    K = _skew_batch(w[None])[0]
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * (K @ K)
+    return np.eye(3) + (math.sin(th) / th) * K + ((1 - math.cos(th)) / th ** 2) * (K @ K)
+
+
+def _orthonormalise(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    if np.linalg.det(U @ Vt) < 0:
+        U[:, -1] *= -1
+    return U @ Vt
+
+
+def _centred_cost(pc: np.ndarray, qc: np.ndarray, w: np.ndarray, R: np.ndarray, s: np.ndarray) -> float:
+    r = qc - (pc * s) @ R.T
+    return float(w @ np.einsum("ij,ij->i", r, r))
+
+
+def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
+                      init: Transform9D | None = None, max_iter: int = 100,
+                      tol: float = 1e-12) -> Transform9D:
+    """Weighted least-squares 9D fit: ``argmin Σ w_i ‖q_i − R diag(s) p_i − t‖²``, ``s > 0``.
+
+    p: (N,3) source points, CAD frame; q: (N,3) target points, camera frame (``q ≈ R diag(s) p + t``);
+    w: (N,) weights >= 0 (None: all 1); init: starting transform (None: ``fit_anisotropic``, falling
+    back to ``umeyama`` when that is degenerate).
+
+    The optimal translation for given (R, s) is ``t = q̄ − R S p̄`` (weighted means), so the problem is
+    solved on the weighted-centred points in (R, s): first block-coordinate descent (weighted Kabsch
+    for R given s; the closed-form per-axis ``s_k = Σ w (Rᵀq̃)_k p̃_k / Σ w p̃_k²`` given R), then
+    Levenberg–Marquardt with the left perturbation ``R ← exp([δθ]_×) R``, ``s ← s + δs`` until the
+    relative decrease of the cost falls below ``tol`` or ``max_iter`` steps. Steps that would make a
+    scale non-positive are rejected. An axis along which the centred source points have no extent
+    keeps its initial scale (it is unobservable).
+
+    Raises InputError on bad shapes, NaN/inf, negative weights or fewer than 4 points with positive
+    weight.
+    """
+    p, q, w = _points_pair(p, q, w)
+    if np.count_nonzero(w > 0) < 4:
+        raise InputError("refit_anisotropic: needs at least 4 points with positive weight")
+    if max_iter < 0:
+        raise InputError(f"refit_anisotropic: max_iter must be >= 0, got {max_iter}")
+    sw = w.sum()
+    w = w / sw
+    p_bar = w @ p
+    q_bar = w @ q
+    pc = p - p_bar
+    qc = q - q_bar
+
+    if init is None:
+        init = fit_anisotropic(p, q, w)
+        if init is None:
+            init = umeyama(p, q, w)
+    R = np.array(init.R, dtype=np.float64)
+    s = np.array(init.s, dtype=np.float64)
+    den = w @ (pc * pc)  # Σ w p̃_k²
+    observable = den > 1e-24 * max(float(den.max()), 1e-300)
+    cost = _centred_cost(pc, qc, w, R, s)
+
+    # block-coordinate descent: cheap, monotone, gets close to the optimum
+    wq = qc * w[:, None]
+    for _ in range(min(max_iter, 20)):
+        H = wq.T @ (pc * s)  # Σ w q̃ (S p̃)ᵀ
+        U, _, Vt = np.linalg.svd(H)
+        E = np.ones(3)
+        if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+            E[2] = -1.0
+        R_new = (U * E) @ Vt
+        num = np.einsum("ik,ik->k", qc @ R_new * w[:, None], pc)  # Σ w (Rᵀ q̃)_k p̃_k
+        s_new = s.copy()
+        upd = observable & (num > 0)
+        s_new[upd] = num[upd] / den[upd]
+        new_cost = _centred_cost(pc, qc, w, R_new, s_new)
+        if new_cost > cost:
+            break
+        dec = cost - new_cost
+        R, s, cost = R_new, s_new, new_cost
+        if dec <= tol * cost or cost == 0.0:
+            break
+
+    # Levenberg–Marquardt on (δθ, δs)
+    lam = 1e-6
+    sqrt_w = np.sqrt(w)
+    for _ in range(max_iter):
+        if cost == 0.0:
+            break
+        u = (pc * s) @ R.T  # R S p̃
+        r = (qc - u) * sqrt_w[:, None]  # (N,3)
+        J = np.empty((p.shape[0], 3, 6))
+        J[:, :, :3] = _skew_batch(u)  # ∂r/∂δθ (left perturbation)
+        J[:, :, 3:] = -R[None, :, :] * pc[:, None, :]  # ∂r/∂δs = −R diag(p̃)
+        J *= sqrt_w[:, None, None]
+        JtJ = np.einsum("nia,nib->ab", J, J)
+        g = np.einsum("nia,ni->a", J, r)
+        d = np.diag(JtJ).copy()
+        d[d <= 0] = 1.0
+        accepted = False
+        for _inner in range(30):
+            try:
+                step = -np.linalg.solve(JtJ + lam * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            s_try = s + step[3:]
+            if np.all(s_try > 0):
+                R_try = _so3_exp(step[:3]) @ R
+                c_try = _centred_cost(pc, qc, w, R_try, s_try)
+                if c_try <= cost:
+                    accepted = True
+                    break
+            lam *= 10.0
+        if not accepted:
+            break
+        dec = cost - c_try
+        R, s, cost = R_try, s_try, c_try
+        lam = max(lam / 10.0, 1e-12)
+        if dec <= tol * cost:
+            break
+
+    R = _orthonormalise(R)
+    t = q_bar - R @ (s * p_bar)
+    return Transform9D(R, t, s)

@@ -1,0 +1,5 @@
+"""Robust estimation: the 9D RANSAC with a final weighted refit (METHOD §5.10)."""
+
+from .ransac import RansacResult, ransac_9d
+
+__all__ = ["RansacResult", "ransac_9d"]
