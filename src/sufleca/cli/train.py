@@ -1,0 +1,36 @@
+"""``sufleca train CONFIG.yaml [--resume CKPT] [--out DIR]``: train a feature model (``sufleca.train``).
+
+Single process by default; under ``torchrun --nproc_per_node N -m sufleca train CONFIG`` each
+process is one DDP rank. Writes to ``--out`` (default: the config's ``out_dir``) the latest
+checkpoint, the final and best models and ``history.json``; prints a summary line as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..errors import InputError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="train a feature model from a YAML config",
+                              description="Train a feature model (NOC-supervised) from a YAML TrainConfig.")
+    p.add_argument("config", help="YAML file with TrainConfig keys (unknown keys fail)")
+    p.add_argument("--resume", default=None, help="training checkpoint to continue from")
+    p.add_argument("--out", default=None, help="output folder (overrides the config's out_dir)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..train import TrainConfig, launch
+
+    cfg = TrainConfig.from_yaml(args.config)
+    if args.resume is not None and not str(args.resume).strip():
+        raise InputError("--resume: empty path")
+    res = launch(cfg, resume=args.resume, out_dir=args.out, progress=not args.no_progress)
+    summary = {"step": res.step, "wall_s": round(res.wall_s, 1), "model": str(res.model_path),
+               "best_model": str(res.best_model_path) if res.best_model_path else None, "best_val": res.best_val}
+    print(json.dumps(summary))
+    return 0
