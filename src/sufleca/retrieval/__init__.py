@@ -1,0 +1,27 @@
+"""Zero-shot CAD retrieval (METHOD §7, paper supplement F).
+
+A CAD library is rendered from 48 grey template views per CAD (``templates``), each featurised by a
+``DenseFeaturizer`` into on-object patch descriptors and one generalised-mean pooled descriptor
+(``pooling``), and stored in a ``RetrievalIndex`` (``index``) with per-category nearest-neighbour
+partitions (``ann``). A masked image is matched coarsely against the pooled descriptors, the best
+CAD-view hypotheses are reranked by patch-level similarity, and the CADs are ranked by their best
+view (``search``)::
+
+    from sufleca.retrieval import build_index, discover_cads, retrieve
+    index = build_index(discover_cads(["meshes/"]), featurizer, out="library.idx")
+    hits = retrieve(image, mask, index, featurizer, category="chair", top=5)
+"""
+
+from .ann import AnnIndex, brute_force
+from .index import (CadRecord, CadSource, IndexConfig, RetrievalIndex, build_index, describe_crops, discover_cads,
+                    load_index)
+from .pooling import gem_pool, masked_patch_descriptors, patch_coverage
+from .search import QueryDescriptors, RetrievalHit, SearchConfig, describe_query, patch_similarity, retrieve, search
+from .templates import TemplateConfig, object_crop, render_templates, template_directions, template_poses
+
+__all__ = [
+    "AnnIndex", "CadRecord", "CadSource", "IndexConfig", "QueryDescriptors", "RetrievalHit", "RetrievalIndex",
+    "SearchConfig", "TemplateConfig", "brute_force", "build_index", "describe_crops", "describe_query",
+    "discover_cads", "gem_pool", "load_index", "masked_patch_descriptors", "object_crop", "patch_coverage", "patch_similarity",
+    "render_templates", "retrieve", "search", "template_directions", "template_poses",
+]
