@@ -2,8 +2,18 @@ import numpy as np
 import pytest
 
 from sufleca.errors import ConfigError, InputError
-from sufleca.eval.errors import (SYM_NONE, SYM_ROTATE_UP_2, SYM_ROTATE_UP_4, SYM_ROTATE_UP_INF, AccuracyConfig,
-                                 is_correct, pose_errors, rotation_error_deg, scale_error, translation_error)
+from sufleca.eval.errors import (
+    SYM_NONE,
+    SYM_ROTATE_UP_2,
+    SYM_ROTATE_UP_4,
+    SYM_ROTATE_UP_INF,
+    AccuracyConfig,
+    is_correct,
+    pose_errors,
+    rotation_error_deg,
+    scale_error,
+    translation_error,
+)
 from sufleca.geometry.transforms import random_rotation, rotation_about_axis, rotation_angle_deg
 from sufleca.types import Transform9D
 

@@ -2,8 +2,17 @@ import numpy as np
 import pytest
 
 from sufleca.errors import ConfigError, InputError
-from sufleca.eval.geometric import (GeometricConfig, aabb, add_s, box_iou_3d, diameter, geometric_metrics,
-                                    icp_rotation_deg, sample_surface, surface_points)
+from sufleca.eval.geometric import (
+    GeometricConfig,
+    aabb,
+    add_s,
+    box_iou_3d,
+    diameter,
+    geometric_metrics,
+    icp_rotation_deg,
+    sample_surface,
+    surface_points,
+)
 from sufleca.geometry.transforms import rotation_about_axis
 from sufleca.render.mesh import Mesh
 from sufleca.types import Transform9D

@@ -3,9 +3,21 @@ import pytest
 
 from sufleca.errors import ConfigError, InputError
 from sufleca.eval.errors import SYM_NONE, SYM_ROTATE_UP_4
-from sufleca.eval.protocol import (FramePrediction, GTInstance, Prediction, ProtocolConfig, cap_per_class,
-                                   evaluate, evaluate_frames, match_scene, percentile_ranks, rank_order,
-                                   ranking_scores, summarize_accuracy, suppress_duplicates)
+from sufleca.eval.protocol import (
+    FramePrediction,
+    GTInstance,
+    Prediction,
+    ProtocolConfig,
+    cap_per_class,
+    evaluate,
+    evaluate_frames,
+    match_scene,
+    percentile_ranks,
+    rank_order,
+    ranking_scores,
+    summarize_accuracy,
+    suppress_duplicates,
+)
 from sufleca.geometry.transforms import compose, inverse, random_rotation, rotation_about_axis
 from sufleca.types import Transform9D
 

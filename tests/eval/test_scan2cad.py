@@ -7,9 +7,17 @@ import pytest
 from sufleca.errors import InputError
 from sufleca.eval.errors import SYM_ROTATE_UP_2
 from sufleca.eval.protocol import FramePrediction, Prediction
-from sufleca.eval.scan2cad import (CATID_TO_CLASS, category_name, parse_annotations, read_annotations,
-                                   read_frame_predictions, read_predictions_csv, trs_matrix,
-                                   write_frame_predictions, write_predictions_csv)
+from sufleca.eval.scan2cad import (
+    CATID_TO_CLASS,
+    category_name,
+    parse_annotations,
+    read_annotations,
+    read_frame_predictions,
+    read_predictions_csv,
+    trs_matrix,
+    write_frame_predictions,
+    write_predictions_csv,
+)
 from sufleca.geometry.transforms import matrix_from_quat, random_rotation
 from sufleca.types import Transform9D
 

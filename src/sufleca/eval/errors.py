@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -102,12 +103,12 @@ class PoseErrors:
         """(N,) bool: all three errors within the thresholds (inclusive)."""
         return is_correct(self, config)
 
-    def __getitem__(self, idx: Any) -> "PoseErrors":
+    def __getitem__(self, idx: Any) -> PoseErrors:
         return PoseErrors(np.atleast_1d(self.translation_m[idx]), np.atleast_1d(self.rotation_deg[idx]),
                           np.atleast_1d(self.scale_pct[idx]))
 
     @classmethod
-    def concatenate(cls, parts: Sequence["PoseErrors"]) -> "PoseErrors":
+    def concatenate(cls, parts: Sequence[PoseErrors]) -> PoseErrors:
         if not parts:
             z = np.zeros(0)
             return cls(z, z.copy(), z.copy())

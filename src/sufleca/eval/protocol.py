@@ -31,7 +31,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter, defaultdict
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.stats import rankdata
@@ -40,8 +41,17 @@ from ..config import ConfigBase
 from ..errors import ConfigError, InputError
 from ..geometry.transforms import compose
 from ..types import Transform9D
-from .errors import (SYM_NONE, AccuracyConfig, PoseErrors, is_correct, pose_errors, rotation_error_deg,
-                     scale_error, symmetry_order, translation_error)
+from .errors import (
+    SYM_NONE,
+    AccuracyConfig,
+    PoseErrors,
+    is_correct,
+    pose_errors,
+    rotation_error_deg,
+    scale_error,
+    symmetry_order,
+    translation_error,
+)
 
 #: The nine Scan2CAD benchmark classes of ScanNet25k, in table order.
 SCAN2CAD_CLASSES = ("bathtub", "bed", "bin", "bookshelf", "cabinet", "chair", "display", "sofa", "table")
@@ -133,7 +143,7 @@ class ProtocolConfig(ConfigBase):
             raise ConfigError(f"{n}.categories={self.categories!r}: must be a tuple of class names")
 
     @classmethod
-    def scan_level(cls, **overrides: Any) -> "ProtocolConfig":
+    def scan_level(cls, **overrides: Any) -> ProtocolConfig:
         """Scan2CAD's benchmark matching: no NMS, no per-class cap."""
         return cls.from_dict({"nms": False, "cap_per_class": False, **overrides})
 
