@@ -186,3 +186,12 @@ def test_protocol_config_validation():
         ProtocolConfig(ranking="median")
     cfg = ProtocolConfig.from_dict({"accuracy": {"max_rotation_deg": 10}, "categories": ["chair"]})
     assert cfg.accuracy.max_rotation_deg == 10 and cfg.categories == ("chair",)
+
+
+def test_records_are_json_ready_with_missing_fit_scores():
+    import json
+
+    ev = evaluate([pred("A", "bed", [0, 0, 0], fit=None), pred("A", "bed", [3, 0, 0], fit=2.0)],
+                  [gt("A", "bed", [0, 0, 0])], ProtocolConfig(ranking="fit", cap_per_class=False))
+    assert ev.pred_records[0]["rank_score"] is None and ev.inst_acc == 100.0
+    json.dumps(ev.to_dict(), allow_nan=False)

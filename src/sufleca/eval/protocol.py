@@ -169,6 +169,12 @@ def _score_value(x: float | None) -> float:
     return -np.inf if math.isnan(x) else x
 
 
+def _json_float(x: float) -> float | None:
+    """``x`` as a float, ``None`` when not finite (JSON has no inf)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
 def ranking_scores(predictions: Sequence[Prediction], ranking: str = "mixed") -> np.ndarray:
     """(n,) ranking scores of the predictions of ONE scene (higher ranks first).
 
@@ -410,7 +416,7 @@ def evaluate(predictions: Iterable[Prediction], gts: Iterable[GTInstance],
                 gt_err[g] = {"prediction": same[b].source, "nearest_unmatched": True, **e.row(b)}
         for k, (i, p) in enumerate(zip(ranked_idx, ranked)):
             rec: dict[str, Any] = {"scene_id": p.scene_id, "category": p.category, "source": p.source,
-                                   "rank_score": float(scores[order[k]]), "fate": fate[k]}
+                                   "rank_score": _json_float(scores[order[k]]), "fate": fate[k]}
             if fate[k] == "matched":
                 j = int(np.flatnonzero(kept == k)[0])
                 g = gt_by_scene[scene][gt_local[j]]
