@@ -380,8 +380,9 @@ def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = N
     try:
         loaded = trimesh.load(str(p), process=False)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many unrelated types for malformed files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"mesh file {str(p)!r}: cannot be read as {ext[1:]} ({first})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise InputError(f"mesh file {str(p)!r}: cannot be read as {ext[1:]} ({type(exc).__name__}: {first})") \
+            from None
     parts: list[_Part] = []
     if isinstance(loaded, trimesh.Scene):
         for node in loaded.graph.nodes_geometry:

@@ -104,9 +104,10 @@ void main() {
 """
 
 
-# The background pass: one triangle covering the window, at the far plane, written before the
-# objects with depth writes off. It fills every attachment's background value (colour or image,
-# NaN points, zero normals and depth, instance 0), so nothing is fixed up on the CPU afterwards.
+# The background pass: one triangle covering the window, at the far plane (depth 1), drawn first
+# with the depth test set to "always" so that it also resets the depth buffer. It fills every
+# attachment's background value (colour or image, NaN points, zero normals and depth, instance 0),
+# so nothing is fixed up on the CPU afterwards.
 _BACKGROUND_VERTEX_SHADER = """
 #version 330
 void main() {
@@ -379,9 +380,11 @@ class Renderer:
 
         ctx = self._ctx
         self._fbo.use()
-        self._fbo.clear(depth=1.0)
-        ctx.enable_only(ctx.NOTHING)  # background pass: no depth test or write, no blending, no culling
-        ctx.depth_mask = False
+        # background pass: writes every attachment and the far-plane depth 1.0 everywhere (depth test
+        # "always"), which replaces a clear; no blending, no culling
+        ctx.enable_only(ctx.DEPTH_TEST)
+        ctx.depth_func = "1"
+        ctx.depth_mask = True
         bg = self._bg_program
         if background_rgb.ndim == 3:
             self._bg_texture.write(np.ascontiguousarray(background_rgb).tobytes())
@@ -391,8 +394,7 @@ class Renderer:
             bg["use_image"].value = 0
             bg["color"].value = tuple(float(c) / 255.0 for c in background_rgb)
         self._bg_vao.render(mode=ctx.TRIANGLES, vertices=3)
-        ctx.depth_mask = True
-        ctx.enable_only(ctx.DEPTH_TEST)  # objects: nearest surface wins, culling off, no blending
+        ctx.depth_func = "<"  # objects: nearest surface wins, culling off, no blending
 
         prog = self._program
         prog["P"].write(projection_matrix(camera, near, far).T.astype("f4").tobytes())
