@@ -45,7 +45,7 @@ def test_coarse_search_equals_brute_force_with_hnsw_partitions(synthetic_index):
             np.testing.assert_array_equal(r_ann, r_bf)
             np.testing.assert_allclose(s_ann, s_bf, atol=1e-5)
     # and the merged ungated search is the global brute force
-    s_all, r_all = brute_force(idx.pooled, q[None], 30)
+    _, r_all = brute_force(idx.pooled, q[None], 30)
     np.testing.assert_array_equal(idx.coarse_search(q, 30, exact=True)[1], r_all[0])
 
 

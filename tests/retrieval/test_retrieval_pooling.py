@@ -50,7 +50,7 @@ def test_masked_patch_descriptors_cap_is_spread_and_deterministic():
     f = _unit_fmap(D=4, h=32, w=32)
     mask = np.ones((32, 32), bool)
     d1, rc1 = masked_patch_descriptors(f, mask, max_patches=16)
-    d2, rc2 = masked_patch_descriptors(f, mask, max_patches=16)
+    _, rc2 = masked_patch_descriptors(f, mask, max_patches=16)
     assert rc1.shape == (16, 2)
     np.testing.assert_array_equal(rc1, rc2)
     assert len({tuple(r) for r in rc1}) == 16

@@ -7,8 +7,17 @@ from sufleca.data.procedural import make_object
 from sufleca.errors import InputError, StaleCacheError
 from sufleca.models.random_features import RandomProjectionFeaturizer
 from sufleca.render.views import look_at
-from sufleca.retrieval import (CadSource, IndexConfig, SearchConfig, TemplateConfig, build_index, describe_query,
-                               patch_similarity, retrieve, search)
+from sufleca.retrieval import (
+    CadSource,
+    IndexConfig,
+    SearchConfig,
+    TemplateConfig,
+    build_index,
+    describe_query,
+    patch_similarity,
+    retrieve,
+    search,
+)
 from sufleca.retrieval.search import QueryDescriptors
 from sufleca.types import Camera
 
@@ -131,8 +140,8 @@ def test_ann_search_equals_brute_force_on_the_library(library, silhouette_featur
 def test_template_view_queries_itself_and_stale_featurizer_is_refused(library, silhouette_featurizer):
     objs, idx = library
     # an exact template (grey, template pose) retrieves its own CAD and view with score 1
-    from sufleca.retrieval.templates import render_templates
     from sufleca.render.renderer import Renderer
+    from sufleca.retrieval.templates import render_templates
 
     side = round(idx.template_config.render_scale * idx.input_size)
     ts = render_templates(objs["table/2"].mesh, Renderer(side, side), idx.template_config, idx.input_size)

@@ -7,7 +7,13 @@ import trimesh
 from sufleca.errors import ConfigError, InputError
 from sufleca.geometry.camera import project
 from sufleca.render.mesh import Mesh
-from sufleca.retrieval.templates import TemplateConfig, object_crop, render_templates, template_directions, template_poses
+from sufleca.retrieval.templates import (
+    TemplateConfig,
+    object_crop,
+    render_templates,
+    template_directions,
+    template_poses,
+)
 
 
 def box_mesh(extents=(0.6, 1.0, 0.4), up_axis="+y"):

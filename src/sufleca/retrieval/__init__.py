@@ -13,10 +13,26 @@ view (``search``)::
 """
 
 from .ann import AnnIndex, brute_force
-from .index import (CadRecord, CadSource, IndexConfig, RetrievalIndex, build_index, describe_crops, discover_cads,
-                    load_index)
+from .index import (
+                    CadRecord,
+                    CadSource,
+                    IndexConfig,
+                    RetrievalIndex,
+                    build_index,
+                    describe_crops,
+                    discover_cads,
+                    load_index,
+)
 from .pooling import gem_pool, masked_patch_descriptors, patch_coverage
-from .search import QueryDescriptors, RetrievalHit, SearchConfig, describe_query, patch_similarity, retrieve, search
+from .search import (
+                    QueryDescriptors,
+                    RetrievalHit,
+                    SearchConfig,
+                    describe_query,
+                    patch_similarity,
+                    retrieve,
+                    search,
+)
 from .templates import TemplateConfig, object_crop, render_templates, template_directions, template_poses
 
 __all__ = [

@@ -63,7 +63,7 @@ class AnnIndex:
 
     @classmethod
     def build(cls, vectors: np.ndarray, kind: str = "auto", exact_max: int = 200_000, hnsw_m: int = 32,
-              ef_construction: int = 200, ef_search: int = 256) -> "AnnIndex":
+              ef_construction: int = 200, ef_search: int = 256) -> AnnIndex:
         """vectors: (N,D) float32, unit rows. ``kind="auto"`` picks exact up to ``exact_max`` rows."""
         _require_faiss()
         V = np.ascontiguousarray(vectors, dtype=np.float32)
@@ -106,7 +106,7 @@ class AnnIndex:
         return faiss.serialize_index(self.index)
 
     @classmethod
-    def from_bytes(cls, data: np.ndarray, kind: str, ef_search: int = 256) -> "AnnIndex":
+    def from_bytes(cls, data: np.ndarray, kind: str, ef_search: int = 256) -> AnnIndex:
         _require_faiss()
         index = faiss.deserialize_index(np.ascontiguousarray(data, dtype=np.uint8))
         return cls(kind=kind, index=index, n=int(index.ntotal), dim=int(index.d), ef_search=int(ef_search))

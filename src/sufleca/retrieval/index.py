@@ -32,8 +32,9 @@ import os
 import shutil
 import time
 import uuid
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -365,8 +366,7 @@ class RetrievalIndex:
             with open(tmp / "patches.f16", "wb") as fh:
                 P = self.patches.shape[0]
                 step = 1 << 18
-                for s in range(0, P, step):
-                    fh.write(np.ascontiguousarray(self.patches[s:s + step], dtype=np.float16).tobytes())
+                fh.writelines(np.ascontiguousarray(self.patches[s:s + step], dtype=np.float16).tobytes() for s in range(0, P, step))
         np.save(tmp / "pooled.npy", self.pooled)
         np.save(tmp / "template_cad.npy", self.template_cad)
         np.save(tmp / "template_view.npy", self.template_view)
@@ -403,7 +403,7 @@ class RetrievalIndex:
 
     @classmethod
     def load(cls, path: str | os.PathLike, featurizer=None, template_config: TemplateConfig | None = None,
-             index_config: IndexConfig | None = None, mmap: bool = True) -> "RetrievalIndex":
+             index_config: IndexConfig | None = None, mmap: bool = True) -> RetrievalIndex:
         """Open the index folder ``path``; with ``featurizer`` / configs given, refuse a stale index
         (``StaleCacheError``). ``mmap`` memory-maps the dense patches instead of reading them."""
         root = Path(path)
@@ -453,7 +453,7 @@ class RetrievalIndex:
         return index
 
     @classmethod
-    def build(cls, sources: Iterable[CadSource], featurizer, **kwargs: Any) -> "RetrievalIndex":
+    def build(cls, sources: Iterable[CadSource], featurizer, **kwargs: Any) -> RetrievalIndex:
         """Same as ``build_index``."""
         return build_index(sources, featurizer, **kwargs)
 
@@ -492,7 +492,7 @@ class _PatchSink:
         self.dim = dim
         self.n = 0
         self._chunks: list[np.ndarray] = []
-        self._fh = open(file, "wb") if file is not None else None
+        self._fh = open(file, "wb") if file is not None else None  # noqa: SIM115 - closed by close()
 
     def add(self, rows: np.ndarray) -> int:
         start = self.n
@@ -505,6 +505,7 @@ class _PatchSink:
         return start
 
     def close(self) -> np.ndarray | None:
+        """Finish: the in-memory rows (P,D), or None when they went to the file (closed here)."""
         if self._fh is not None:
             self._fh.close()
             return None
@@ -529,7 +530,7 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
     dim = int(featurizer.dim)
     if renderer is None:
         from ..render.renderer import Renderer
-        side = int(round(tcfg.render_scale * size))
+        side = round(tcfg.render_scale * size)
         renderer = Renderer(side, side)
     src_list = list(sources)
     ids = [s.cad_id for s in src_list]
@@ -538,6 +539,7 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
         raise InputError(f"cad_id {dup!r} appears more than once")
     tmp = _temp_sibling(Path(out)) if out is not None else None
     t0 = time.perf_counter()
+    sink = None
     try:
         sink = _PatchSink(dim, tmp / "patches.f16" if tmp is not None else None)
         cads: list[CadRecord] = []
@@ -592,5 +594,7 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
         _commit_dir(tmp, Path(out))
         return RetrievalIndex.load(out)
     finally:
+        if sink is not None and sink._fh is not None and not sink._fh.closed:
+            sink._fh.close()
         if tmp is not None and tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

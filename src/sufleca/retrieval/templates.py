@@ -187,7 +187,7 @@ def render_templates(mesh: Mesh, renderer, config: TemplateConfig, size: int) ->
 
     renderer: a ``render.renderer.Renderer`` of side ``round(config.render_scale * size)``.
     """
-    side = int(round(config.render_scale * size))
+    side = round(config.render_scale * size)
     if (renderer.width, renderer.height) != (side, side):
         raise InputError(f"renderer: expected {side}x{side} for templates of size {size}, "
                          f"got {renderer.width}x{renderer.height}")

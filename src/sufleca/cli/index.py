@@ -1,0 +1,92 @@
+"""``sufleca index``: build or inspect a zero-shot retrieval index of a CAD library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("index", help="build or inspect a CAD retrieval index",
+                       description="Zero-shot CAD retrieval index: 48 grey template views per CAD, featurised "
+                                   "and pooled (METHOD §7).")
+    isub = p.add_subparsers(dest="index_command", metavar="ACTION")
+    b = isub.add_parser("build", help="render, featurise and index every mesh under MESH_DIR...",
+                        description="Index every mesh file (.obj .ply .off .stl .glb .gltf) found recursively under "
+                                    "the given folders. The category of a mesh is its first sub-folder, or what "
+                                    "--categories maps its id, path, stem or folder to.")
+    b.add_argument("mesh_dirs", nargs="+", metavar="MESH_DIR", help="folder(s) of meshes, optionally in "
+                   "category sub-folders")
+    b.add_argument("--out", required=True, help="index folder to write (replaced atomically if it is an index)")
+    b.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
+    b.add_argument("--categories", default=None, help="JSON object mapping CAD id / file / folder -> category")
+    b.add_argument("--config", default=None, help="YAML/JSON with 'templates' and/or 'index' overrides "
+                   "(TemplateConfig, IndexConfig)")
+    b.add_argument("--up-axis", default="+y", help="up axis of the meshes (default +y)")
+    b.add_argument("--skip-invalid", action="store_true", help="record unreadable meshes and go on")
+    b.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=run_build)
+    i = isub.add_parser("info", help="print what an index holds")
+    i.add_argument("index", help="index folder")
+    i.set_defaults(func=run_info)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _read_overrides(path: str | None) -> tuple[dict, dict]:
+    if path is None:
+        return {}, {}
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"--config: file not found: {p}")
+    import yaml
+
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"--config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict) or set(data) - {"templates", "index"}:
+        raise InputError(f"--config: {p} must be a mapping with keys 'templates' and/or 'index'")
+    return dict(data.get("templates") or {}), dict(data.get("index") or {})
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from ..models.registry import load_featurizer
+    from ..render.mesh import UP_AXES
+    from ..retrieval import IndexConfig, TemplateConfig, build_index, discover_cads
+
+    if args.up_axis not in UP_AXES:
+        raise InputError(f"--up-axis: {args.up_axis!r} not in {sorted(UP_AXES)}")
+    t_over, i_over = _read_overrides(args.config)
+    tcfg, icfg = TemplateConfig.from_dict(t_over), IndexConfig.from_dict(i_over)
+    sources = discover_cads(args.mesh_dirs, args.categories, up_axis=args.up_axis)
+    model = load_featurizer(args.model, device=args.device)
+    index = build_index(sources, model, tcfg, icfg, out=args.out, progress=not args.no_progress,
+                        skip_invalid=args.skip_invalid)
+    cats = [c for c in index.categories if c is not None]
+    print(f"indexed {index.n_cads} CADs ({index.n_templates} templates, {len(cats)} categories"
+          f"{': ' + ', '.join(cats) if cats else ''}) in {index.meta['build_seconds']:.1f} s "
+          f"with {index.meta['featurizer']} {index.weights_hash[:12]} -> {args.out}")
+    for s in index.skipped:
+        print(f"skipped {s['cad_id']}: {s['reason']}")
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from ..retrieval import load_index
+
+    index = load_index(args.index)
+    counts = {}
+    for c in index.cads:
+        counts[c.category] = counts.get(c.category, 0) + 1
+    info = {"path": str(args.index), "n_cads": index.n_cads, "n_templates": index.n_templates,
+            "n_patches": int(index.patches.shape[0]), "featurizer": index.meta["featurizer"],
+            "weights_hash": index.weights_hash, "input_size": index.input_size, "dim": index.dim,
+            "key": index.key, "categories": {str(k): v for k, v in counts.items()},
+            "ann": {str(c): index.ann_kind(c) for c in index.categories if index.partition_size(c)},
+            "skipped": len(index.skipped)}
+    print(json.dumps(info, indent=1))
+    return 0

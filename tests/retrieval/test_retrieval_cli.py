@@ -1,0 +1,87 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sufleca.cli import main
+from sufleca.data.procedural import make_object
+from sufleca.render.mesh import load_mesh, save_mesh
+from sufleca.retrieval import TemplateConfig, load_index
+from sufleca.retrieval.templates import template_poses
+
+
+@pytest.fixture(scope="module")
+def mesh_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("meshes")
+    for cat, seeds in (("bin", (0, 1)), ("display", (0, 1))):
+        for s in seeds:
+            (root / cat).mkdir(exist_ok=True)
+            save_mesh(make_object(cat, s).mesh, root / cat / f"{cat}_{s}.ply")
+    return root
+
+
+def test_index_build_info_and_retrieve(mesh_dir, tmp_path, capsys, renderer_for):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("templates:\n  views_per_ring: [8]\n  distance_factors: [1.0]\nindex:\n  pool_p: 2.0\n")
+    out = tmp_path / "lib.idx"
+    assert main(["index", "build", str(mesh_dir), "--out", str(out), "--model", "random", "--config", str(cfg),
+                 "--no-progress"]) == 0
+    assert "indexed 4 CADs (32 templates, 2 categories: bin, display)" in capsys.readouterr().out
+    assert main(["index", "info", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_cads"] == 4 and info["categories"] == {"bin": 2, "display": 2}
+    index = load_index(out)
+    assert index.template_config == TemplateConfig(views_per_ring=(8,), distance_factors=(1.0,))
+    assert index.index_config.pool_p == 2.0
+
+    # query: the exact template render of display_1, view 5 (grey, template pose) -> itself, score 1
+    mesh = load_mesh(mesh_dir / "display" / "display_1.ply")
+    side = round(index.template_config.render_scale * index.input_size)
+    camera, poses, near, far = template_poses(mesh, index.template_config, side)
+    r = renderer_for(side).render(camera, [(mesh, poses[5])], background=index.template_config.background,
+                                  near=near, far=far, flat_color=index.template_config.shade_grey,
+                                  ambient=index.template_config.ambient)
+    Image.fromarray(r.rgb).save(tmp_path / "img.png")
+    Image.fromarray((r.instance > 0).astype(np.uint8) * 255).save(tmp_path / "mask.png")
+    res = tmp_path / "res"
+    argv = ["retrieve", "--image", str(tmp_path / "img.png"), "--mask", str(tmp_path / "mask.png"), "--index",
+            str(out), "--model", "random", "--top", "3", "--out", str(res)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert printed.splitlines()[0].split() == ["rank", "cad_id", "category", "score", "coarse", "view"]
+    assert printed.splitlines()[1].split()[:3] == ["1", "display/display_1", "display"]
+    payload = json.loads((res / "retrieval.json").read_text())
+    top = payload["hits"][0]
+    assert top["cad_id"] == "display/display_1" and top["best_view"] == 5 and top["score"] > 0.99  # float16 patches, other patch subsets
+    assert top["mesh_path"] == str((mesh_dir / "display" / "display_1.ply").resolve())
+    assert len(payload["hits"]) == 3 and payload["index_key"] == index.key
+    # the category gate
+    assert main(argv + ["--category", "bin"]) == 0
+    capsys.readouterr()
+    payload = json.loads((res / "retrieval.json").read_text())
+    assert [h["category"] for h in payload["hits"]] == ["bin", "bin"]
+    # invalid input: exit 2 with one line
+    assert main(argv + ["--category", "sofa"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sofa" in err[0] and "known categories: bin, display" in err[0]
+
+
+def test_cli_refuses_stale_index_and_bad_input(mesh_dir, tmp_path, capsys, synthetic_index):
+    idx = synthetic_index()  # built "with" weights aaaa
+    path = idx.save(tmp_path / "stale.idx")
+    img = np.zeros((32, 32, 3), np.uint8)
+    Image.fromarray(img).save(tmp_path / "img.png")
+    m = np.zeros((32, 32), np.uint8)
+    m[8:20, 8:20] = 255
+    Image.fromarray(m).save(tmp_path / "mask.png")
+    base = ["retrieve", "--image", str(tmp_path / "img.png"), "--mask", str(tmp_path / "mask.png"), "--index",
+            str(path), "--model", "random", "--out", str(tmp_path / "o")]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert "rebuild it with `sufleca index build`" in err and len(err.strip().splitlines()) == 1
+    Image.fromarray(np.zeros((32, 32), np.uint8)).save(tmp_path / "empty.png")
+    assert main(base[:4] + [str(tmp_path / "empty.png")] + base[5:]) == 2
+    assert "no nonzero pixel" in capsys.readouterr().err
+    assert main(["index", "build", str(tmp_path / "nope"), "--out", str(tmp_path / "x.idx"), "--model", "random"]) == 2
+    assert "not a directory" in capsys.readouterr().err
