@@ -54,6 +54,20 @@ def test_refit_exact_on_noise_free_from_any_start():
         _close(pr.refit_anisotropic(p, q, init=init), T.R, T.s, T.t, 1e-6)
 
 
+def test_refit_planar_source_keeps_unobservable_scale():
+    """A flat object (all p_z = 0): R, s_x, s_y and t are recovered, s_z keeps its initial value."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        T = _random_T(rng)
+        p = np.concatenate([rng.uniform(-0.5, 0.5, (30, 2)), np.zeros((30, 1))], axis=1)
+        q = T.apply(p)
+        axis = rng.normal(size=3)
+        R0 = Rotation.from_rotvec(np.radians(10) * axis / np.linalg.norm(axis)).as_matrix() @ T.R
+        init = Transform9D(R0, T.t, T.s * [1.1, 0.9, 1.7])
+        est = pr.refit_anisotropic(p, q, init=init)
+        _close(est, T.R, [T.s[0], T.s[1], 1.7 * T.s[2]], T.t, 1e-6)
+
+
 def test_batch_matches_single_solver():
     rng = np.random.default_rng(2)
     B, m = 64, 6
@@ -79,7 +93,7 @@ def test_refit_reaches_least_squares_optimum(weighted, noise, n, hard):
     """The refit's cost is no higher than scipy's least_squares started from the truth.
 
     The hard cases (5 cm noise on 8 points, per-axis scale ratio 2) are where block-coordinate
-    descent alone stalls (relative gap ~1e-6): they need the Levenberg-Marquardt stage.
+    descent alone stalls (relative gap ~1e-6): they need the Newton stage on SO(3).
     """
     rng = np.random.default_rng(3 + weighted + 2 * hard)
     for _ in range(15 if not hard else 40):

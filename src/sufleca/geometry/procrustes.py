@@ -15,8 +15,8 @@ Solvers
   (reflection fixed), ``s_k = Σ_i (Rᵀ q_i)_k p_ik / Σ_i p_ik²`` and ``t = q̄ − R S p̄``. It is exact on
   noise-free data and a good, but not optimal, estimate on noisy data.
 - ``refit_anisotropic``: the weighted least-squares optimum ``min Σ w_i ‖q_i − R S p_i − t‖²`` by
-  block-coordinate descent followed by Levenberg–Marquardt on SO(3) × R³ (translation eliminated
-  in closed form).
+  block-coordinate descent followed by damped Newton steps on SO(3); translation and scales are
+  eliminated in closed form, so after one pass over the points it works on 3x3 moments.
 
 The numerical kernels are numba-compiled (``cache=True``: the first call in a fresh install
 compiles them once, a few seconds; later processes load the cache).
@@ -169,10 +169,12 @@ def _inv_transpose3(a, out):
 def _polar_rotation(A, tol, R, G, lam, V, T):
     """Rotation of the polar decomposition of ``A`` (3,3), reflection fixed, into ``R``.
 
-    With ``A = U Σ Vᵀ`` (σ1 >= σ2 >= σ3) the closest rotation is ``U diag(1, 1, d) Vᵀ``,
-    ``d = sign(det A)``, computed as ``A V diag(1/σ1, 1/σ2, d/σ3) Vᵀ`` from the eigen-decomposition of
-    ``AᵀA``; one Newton step ``(R + R⁻ᵀ)/2`` polishes the orthogonality. Returns False when
-    ``σ3 <= tol σ1`` (A numerically singular). ``G``, ``lam``, ``V``, ``T`` are scratch.
+    With ``A = U Σ Vᵀ`` (σ1 >= σ2 >= σ3) the closest rotation is ``U diag(1, 1, det U det V) Vᵀ``.
+    From the eigen-decomposition ``AᵀA = V Σ² Vᵀ``: ``u1 = A v1 / σ1``, ``u2 = A v2 / σ2`` (made
+    orthogonal to u1) and the third column ``det(V) (u1 × u2)``, so that
+    ``R = u1 v1ᵀ + u2 v2ᵀ + det(V) (u1 × u2) v3ᵀ``; this needs only σ2 > 0, so a rank-2 ``A`` (a planar
+    point set) still has its rotation. Returns False when ``σ3 <= tol σ1`` (with ``tol > 0``: A
+    numerically singular) or ``σ2 <= 1e-12 σ1``. ``G``, ``lam``, ``V``, ``T`` are scratch.
     """
     for i in range(3):
         for j in range(3):
@@ -183,24 +185,32 @@ def _polar_rotation(A, tol, R, G, lam, V, T):
     _sym_eig3(G, lam, V)
     if not (lam[0] > 0.0) or not math.isfinite(lam[0]):
         return False
-    if lam[2] <= tol * tol * lam[0]:
+    if tol > 0.0 and lam[2] <= tol * tol * lam[0]:
         return False
-    d = 1.0 if _det3(A) > 0.0 else -1.0
-    f0 = 1.0 / math.sqrt(lam[0])
-    f1 = 1.0 / math.sqrt(lam[1])
-    f2 = d / math.sqrt(lam[2])
-    # T = V diag(f) Vᵀ ; R = A T
+    if lam[1] <= 1e-24 * lam[0]:
+        return False
+    # u1, u2 into the columns 0, 1 of T
+    for c in range(2):
+        for i in range(3):
+            T[i, c] = A[i, 0] * V[0, c] + A[i, 1] * V[1, c] + A[i, 2] * V[2, c]
+    n0 = math.sqrt(T[0, 0] ** 2 + T[1, 0] ** 2 + T[2, 0] ** 2)
     for i in range(3):
-        for j in range(3):
-            T[i, j] = V[i, 0] * f0 * V[j, 0] + V[i, 1] * f1 * V[j, 1] + V[i, 2] * f2 * V[j, 2]
+        T[i, 0] /= n0
+    d01 = T[0, 0] * T[0, 1] + T[1, 0] * T[1, 1] + T[2, 0] * T[2, 1]
     for i in range(3):
-        for j in range(3):
-            R[i, j] = A[i, 0] * T[0, j] + A[i, 1] * T[1, j] + A[i, 2] * T[2, j]
-    if not _inv_transpose3(R, T):
+        T[i, 1] -= d01 * T[i, 0]
+    n1 = math.sqrt(T[0, 1] ** 2 + T[1, 1] ** 2 + T[2, 1] ** 2)
+    if not (n1 > 0.0):
         return False
     for i in range(3):
+        T[i, 1] /= n1
+    dv = _det3(V)
+    T[0, 2] = dv * (T[1, 0] * T[2, 1] - T[2, 0] * T[1, 1])
+    T[1, 2] = dv * (T[2, 0] * T[0, 1] - T[0, 0] * T[2, 1])
+    T[2, 2] = dv * (T[0, 0] * T[1, 1] - T[1, 0] * T[0, 1])
+    for i in range(3):
         for j in range(3):
-            R[i, j] = 0.5 * (R[i, j] + T[i, j])
+            R[i, j] = T[i, 0] * V[j, 0] + T[i, 1] * V[j, 1] + T[i, 2] * V[j, 2]
     return True
 
 
@@ -413,37 +423,189 @@ def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     return Transform9D(R[0], t[0], s[0])
 
 
-def _skew_batch(u: np.ndarray) -> np.ndarray:
-    """(N,3) -> (N,3,3) cross-product matrices ``[u]_×``."""
-    K = np.zeros(u.shape[:-1] + (3, 3))
-    K[..., 0, 1] = -u[..., 2]
-    K[..., 0, 2] = u[..., 1]
-    K[..., 1, 0] = u[..., 2]
-    K[..., 1, 2] = -u[..., 0]
-    K[..., 2, 0] = -u[..., 1]
-    K[..., 2, 1] = u[..., 0]
-    return K
-
-
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: axis-angle vector (3,) -> rotation (3,3)."""
-    th = float(np.linalg.norm(w))
-    K = _skew_batch(w[None])[0]
+@numba.njit(cache=True)
+def _so3_exp_into(w0, w1, w2, E):
+    """Rodrigues: axis-angle (w0, w1, w2) -> rotation written into E (3,3)."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    th = math.sqrt(th2)
     if th < 1e-8:
-        return np.eye(3) + K + 0.5 * (K @ K)
-    return np.eye(3) + (math.sin(th) / th) * K + ((1 - math.cos(th)) / th ** 2) * (K @ K)
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    E[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
+    E[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
+    E[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
+    E[0, 1] = -a * w2 + b * w0 * w1
+    E[1, 0] = a * w2 + b * w0 * w1
+    E[0, 2] = a * w1 + b * w0 * w2
+    E[2, 0] = -a * w1 + b * w0 * w2
+    E[1, 2] = -a * w0 + b * w1 * w2
+    E[2, 1] = a * w0 + b * w1 * w2
 
 
-def _orthonormalise(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    if np.linalg.det(U @ Vt) < 0:
-        U[:, -1] *= -1
-    return U @ Vt
+@numba.njit(cache=True)
+def _col_dots(R, M, a):
+    """a_k = R[:, k] · M[:, k]."""
+    for k in range(3):
+        a[k] = R[0, k] * M[0, k] + R[1, k] * M[1, k] + R[2, k] * M[2, k]
 
 
-def _centred_cost(pc: np.ndarray, qc: np.ndarray, w: np.ndarray, R: np.ndarray, s: np.ndarray) -> float:
-    r = qc - (pc * s) @ R.T
-    return float(w @ np.einsum("ij,ij->i", r, r))
+@numba.njit(cache=True)
+def _reduced_gain(a, D, obs):
+    """g(R) = Σ_k max(a_k, 0)² / D_k over the observable axes (the cost is c0 − g at optimal s)."""
+    g = 0.0
+    for k in range(3):
+        if obs[k] and a[k] > 0.0:
+            g += a[k] * a[k] / D[k]
+    return g
+
+
+@numba.njit(cache=True)
+def _refit_kernel(M, D, obs, c0, R, s, max_iter, tol):
+    """Minimise ``f(R, s) = c0 − 2 Σ_k s_k (Rᵀ M)_kk + Σ_k s_k² D_k`` over R ∈ SO(3), s > 0.
+
+    ``M = Σ w q̃ p̃ᵀ``, ``D_k = Σ w p̃_k²`` and ``c0 = Σ w ‖q̃‖²`` of the weighted-centred points: ``f`` is
+    exactly ``Σ w ‖q̃ − R S p̃‖²`` (``RᵀR = I`` removes the off-diagonal of ``Σ w p̃ p̃ᵀ``). R (3,3) and
+    s (3,) hold the start on entry and the result on exit; axes with ``obs[k] = False`` keep s_k.
+    Stage 1: block-coordinate descent (R = closest rotation to ``M diag(s)``; ``s_k = a_k / D_k``).
+    Stage 2: Newton on SO(3) for ``g(R) = Σ a_k² / D_k`` (s eliminated), left perturbation
+    ``R ← exp([δ]_×) R``, with Levenberg damping when the Hessian is not negative definite.
+    Returns the number of Newton steps taken.
+    """
+    X = np.empty((3, 3))
+    Rn = np.empty((3, 3))
+    G = np.empty((3, 3))
+    V = np.empty((3, 3))
+    T = np.empty((3, 3))
+    E = np.empty((3, 3))
+    Hs = np.empty((3, 3))
+    lam = np.empty(3)
+    a = np.empty(3)
+    grad = np.empty(3)
+    delta = np.empty(3)
+
+    def cost(a_, s_):
+        f = c0
+        for k in range(3):
+            f += -2.0 * s_[k] * a_[k] + s_[k] * s_[k] * D[k]
+        return f
+
+    _col_dots(R, M, a)
+    f_old = cost(a, s)
+    s_new = s.copy()
+    # stage 1: block-coordinate descent
+    for _it in range(min(max_iter, 30)):
+        for i in range(3):
+            for j in range(3):
+                X[i, j] = M[i, j] * s[j]
+        if not _polar_rotation(X, 0.0, Rn, G, lam, V, T):
+            break
+        _col_dots(Rn, M, a)
+        for k in range(3):
+            s_new[k] = a[k] / D[k] if (obs[k] and a[k] > 0.0) else s[k]
+        f_new = cost(a, s_new)
+        if f_new > f_old:
+            break
+        dec = f_old - f_new
+        for i in range(3):
+            s[i] = s_new[i]
+            for j in range(3):
+                R[i, j] = Rn[i, j]
+        f_old = f_new
+        if dec <= tol * f_new or f_new <= 0.0:
+            break
+
+    # stage 2: Newton on g(R)
+    _col_dots(R, M, a)
+    g = _reduced_gain(a, D, obs)
+    mu = 0.0
+    steps = 0
+    for _it in range(max_iter):
+        f_cur = c0 - g
+        if f_cur <= 0.0:
+            break
+        # gradient and Hessian of g in δ: a_k(δ) ≈ a_k + b_k·δ + ½ δᵀ H_k δ, b_k = r_k × m_k,
+        # H_k = (m_k r_kᵀ + r_k m_kᵀ)/2 − a_k I
+        for i in range(3):
+            grad[i] = 0.0
+            for j in range(3):
+                Hs[i, j] = 0.0
+        for k in range(3):
+            if not (obs[k] and a[k] > 0.0):
+                continue
+            r0, r1, r2 = R[0, k], R[1, k], R[2, k]
+            m0, m1, m2 = M[0, k], M[1, k], M[2, k]
+            b0 = r1 * m2 - r2 * m1
+            b1 = r2 * m0 - r0 * m2
+            b2 = r0 * m1 - r1 * m0
+            c = 2.0 / D[k]
+            ak = a[k]
+            grad[0] += c * ak * b0
+            grad[1] += c * ak * b1
+            grad[2] += c * ak * b2
+            rr = (r0, r1, r2)
+            mm = (m0, m1, m2)
+            bb = (b0, b1, b2)
+            for i in range(3):
+                for j in range(3):
+                    hk = 0.5 * (mm[i] * rr[j] + rr[i] * mm[j])
+                    if i == j:
+                        hk -= ak
+                    # ∇²g = Σ c (b bᵀ + a H); we store its negative (PD at a maximum)
+                    Hs[i, j] -= c * (bb[i] * bb[j] + ak * hk)
+        for i in range(3):
+            for j in range(3):
+                G[i, j] = Hs[i, j]
+        _sym_eig3(G, lam, V)
+        shift = 0.0
+        scale_h = max(abs(lam[0]), 1e-300)
+        if lam[2] <= 1e-12 * scale_h:
+            shift = -lam[2] + 1e-9 * scale_h
+        accepted = False
+        for _inner in range(40):
+            for i in range(3):
+                acc = 0.0
+                for k in range(3):
+                    vg = V[0, k] * grad[0] + V[1, k] * grad[1] + V[2, k] * grad[2]
+                    acc += V[i, k] * vg / (lam[k] + shift + mu * scale_h)
+                delta[i] = acc
+            _so3_exp_into(delta[0], delta[1], delta[2], E)
+            for i in range(3):
+                for j in range(3):
+                    Rn[i, j] = E[i, 0] * R[0, j] + E[i, 1] * R[1, j] + E[i, 2] * R[2, j]
+            _col_dots(Rn, M, a)
+            g_try = _reduced_gain(a, D, obs)
+            if g_try >= g:
+                accepted = True
+                break
+            mu = 1e-6 if mu == 0.0 else mu * 10.0
+        if not accepted:
+            _col_dots(R, M, a)
+            break
+        steps += 1
+        inc = g_try - g
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = Rn[i, j]
+        g = g_try
+        mu = mu * 0.1 if mu > 1e-12 else 0.0
+        dnorm = math.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2)
+        if inc <= tol * (c0 - g) or dnorm < 1e-15:
+            break
+    # re-orthonormalise (Newton polish) and set the scales of the final R
+    if _inv_transpose3(R, T):
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = 0.5 * (R[i, j] + T[i, j])
+    _col_dots(R, M, a)
+    for k in range(3):
+        if obs[k] and a[k] > 0.0:
+            s[k] = a[k] / D[k]
+        elif obs[k]:
+            s[k] = max(s[k] * 1e-12, 1e-300)  # the constrained optimum s_k -> 0+
+    return steps
 
 
 def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
@@ -455,13 +617,15 @@ def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     w: (N,) weights >= 0 (None: all 1); init: starting transform (None: ``fit_anisotropic``, falling
     back to ``umeyama`` when that is degenerate).
 
-    The optimal translation for given (R, s) is ``t = q̄ − R S p̄`` (weighted means), so the problem is
-    solved on the weighted-centred points in (R, s): first block-coordinate descent (weighted Kabsch
-    for R given s; the closed-form per-axis ``s_k = Σ w (Rᵀq̃)_k p̃_k / Σ w p̃_k²`` given R), then
-    Levenberg–Marquardt with the left perturbation ``R ← exp([δθ]_×) R``, ``s ← s + δs`` until the
-    relative decrease of the cost falls below ``tol`` or ``max_iter`` steps. Steps that would make a
-    scale non-positive are rejected. An axis along which the centred source points have no extent
-    keeps its initial scale (it is unobservable).
+    The optimal translation for given (R, s) is ``t = q̄ − R S p̄`` (weighted means). On the
+    weighted-centred points the cost is exactly ``c0 − 2 Σ_k s_k (Rᵀ M)_kk + Σ_k s_k² D_k`` with
+    ``M = Σ w q̃ p̃ᵀ``, ``D_k = Σ w p̃_k²``, ``c0 = Σ w ‖q̃‖²``, so after one O(N) pass the solver works on
+    3x3 moments: block-coordinate descent (weighted Kabsch for R given s; ``s_k = (RᵀM)_kk / D_k``
+    given R), then Newton steps on SO(3) (left perturbation ``R ← exp([δθ]_×) R``) for the
+    s-eliminated objective ``Σ_k (RᵀM)_kk² / D_k``, until the relative decrease of the cost falls
+    below ``tol`` or ``max_iter`` steps. An axis along which the centred source points have no extent
+    keeps its initial scale (it is unobservable); a scale whose optimum is not positive ends at a
+    tiny positive value.
 
     Raises InputError on bad shapes, NaN/inf, negative weights or fewer than 4 points with positive
     weight.
@@ -471,12 +635,16 @@ def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
         raise InputError("refit_anisotropic: needs at least 4 points with positive weight")
     if max_iter < 0:
         raise InputError(f"refit_anisotropic: max_iter must be >= 0, got {max_iter}")
-    sw = w.sum()
-    w = w / sw
+    w = w / w.sum()
     p_bar = w @ p
     q_bar = w @ q
     pc = p - p_bar
     qc = q - q_bar
+    wq = qc * w[:, None]
+    M = wq.T @ pc
+    D = w @ (pc * pc)
+    c0 = float(np.sum(wq * qc))
+    obs = D > 1e-24 * max(float(D.max()), 1e-300)
 
     if init is None:
         init = fit_anisotropic(p, q, w)
@@ -484,70 +652,6 @@ def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
             init = umeyama(p, q, w)
     R = np.array(init.R, dtype=np.float64)
     s = np.array(init.s, dtype=np.float64)
-    den = w @ (pc * pc)  # Σ w p̃_k²
-    observable = den > 1e-24 * max(float(den.max()), 1e-300)
-    cost = _centred_cost(pc, qc, w, R, s)
-
-    # block-coordinate descent: cheap, monotone, gets close to the optimum
-    wq = qc * w[:, None]
-    for _ in range(min(max_iter, 20)):
-        H = wq.T @ (pc * s)  # Σ w q̃ (S p̃)ᵀ
-        U, _, Vt = np.linalg.svd(H)
-        E = np.ones(3)
-        if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-            E[2] = -1.0
-        R_new = (U * E) @ Vt
-        num = np.einsum("ik,ik->k", qc @ R_new * w[:, None], pc)  # Σ w (Rᵀ q̃)_k p̃_k
-        s_new = s.copy()
-        upd = observable & (num > 0)
-        s_new[upd] = num[upd] / den[upd]
-        new_cost = _centred_cost(pc, qc, w, R_new, s_new)
-        if new_cost > cost:
-            break
-        dec = cost - new_cost
-        R, s, cost = R_new, s_new, new_cost
-        if dec <= tol * cost or cost == 0.0:
-            break
-
-    # Levenberg–Marquardt on (δθ, δs)
-    lam = 1e-6
-    sqrt_w = np.sqrt(w)
-    for _ in range(max_iter):
-        if cost == 0.0:
-            break
-        u = (pc * s) @ R.T  # R S p̃
-        r = (qc - u) * sqrt_w[:, None]  # (N,3)
-        J = np.empty((p.shape[0], 3, 6))
-        J[:, :, :3] = _skew_batch(u)  # ∂r/∂δθ (left perturbation)
-        J[:, :, 3:] = -R[None, :, :] * pc[:, None, :]  # ∂r/∂δs = −R diag(p̃)
-        J *= sqrt_w[:, None, None]
-        JtJ = np.einsum("nia,nib->ab", J, J)
-        g = np.einsum("nia,ni->a", J, r)
-        d = np.diag(JtJ).copy()
-        d[d <= 0] = 1.0
-        accepted = False
-        for _inner in range(30):
-            try:
-                step = -np.linalg.solve(JtJ + lam * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            s_try = s + step[3:]
-            if np.all(s_try > 0):
-                R_try = _so3_exp(step[:3]) @ R
-                c_try = _centred_cost(pc, qc, w, R_try, s_try)
-                if c_try <= cost:
-                    accepted = True
-                    break
-            lam *= 10.0
-        if not accepted:
-            break
-        dec = cost - c_try
-        R, s, cost = R_try, s_try, c_try
-        lam = max(lam / 10.0, 1e-12)
-        if dec <= tol * cost:
-            break
-
-    R = _orthonormalise(R)
+    _refit_kernel(M, D, obs, c0, R, s, int(max_iter), float(tol))
     t = q_bar - R @ (s * p_bar)
     return Transform9D(R, t, s)
