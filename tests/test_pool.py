@@ -76,7 +76,8 @@ def test_build_pool_points_descriptors_and_poses(pool, featurizer, renderer):
         bg = tuple(int(c) for c in np.random.default_rng(CFG.background_seed).integers(0, 256, (6, 3), dtype=np.uint8)[v])
         out = renderer.render(view.camera, [(mesh, view.T_cam_from_cad)], background=bg)
         uv = X_cam[:, :2] / X_cam[:, 2:] * [view.camera.fx, view.camera.fy] + [view.camera.cx, view.camera.cy]
-        want = featurizer.featurize_points(out.rgb, np.rint(uv))
+        want = featurizer.featurize_points(out.rgb, np.rint(uv), crop_mask=out.instance == 1,
+                                           crop_margin=CFG.crop_margin)
         np.testing.assert_allclose(desc, want, atol=2e-3)
         # selection points are the first FPS points of the same run: their descriptors lead the match ones
         np.testing.assert_array_equal(sel, desc[:64])

@@ -242,9 +242,16 @@ class PoolConfig(ConfigBase):
     n_select_points: int = 512  # FPS points whose descriptors serve render selection
     n_match_points: int = 2048  # FPS points (3D CAD coordinates + descriptors) for matching
     background_seed: int = 0  # random background colour per view, from this seed
+    # Featurise a square crop around the object, its side grown by this fraction on each side, for
+    # the renders AND the image instance (our small CPU models are trained on such crops). None:
+    # resize the whole image to the model's input (the release's behaviour; align_many then
+    # featurises an image once for all its instances).
+    crop_margin: float | None = 0.15
 
     def __post_init__(self) -> None:
         n = type(self).__name__
+        _check(self.crop_margin is None or 0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin,
+               "must be None or in [0, 2]")
         _check(self.n_select_points >= 1, n, "n_select_points", self.n_select_points, "must be >= 1")
         _check(self.n_match_points >= 1, n, "n_match_points", self.n_match_points, "must be >= 1")
 
@@ -260,14 +267,8 @@ class AlignerConfig(ConfigBase):
     ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
     pool: PoolConfig = dataclasses.field(default_factory=PoolConfig)
     n_source_points: int = 1024  # at most this many source points of the chosen view enter matching
-    # "crop": featurise a square crop around each instance mask (our small CPU models are trained
-    # on such crops); "image": featurise the whole image once, resized (the release's behaviour).
-    featurize: str = "crop"
-    crop_margin: float = 0.15  # crop side grows by this fraction on each side
 
     def __post_init__(self) -> None:
         n = type(self).__name__
         _check(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
-        _check(self.featurize in ("crop", "image"), n, "featurize", self.featurize, "must be 'crop' or 'image'")
-        _check(0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin, "must be in [0, 2]")
 

@@ -33,7 +33,7 @@ import torch
 from .config import PoolConfig
 from .errors import InputError, StaleCacheError
 from .geometry.sampling import fps
-from .models.base import DenseFeaturizer, sample_feature_map
+from .models.base import DenseFeaturizer, crop_padded, sample_feature_map, square_crop_box
 from .render.mesh import Mesh, mesh_hash
 from .render.renderer import Renderer
 from .render.views import view_cameras
@@ -151,7 +151,9 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
     Each view is rendered over a random background colour (``cfg.background_seed``); the visible
     pixels' CAD-frame points (from the renderer's point map) are sampled by FPS (start point from
     the same seed) to ``n_select_points`` and ``n_match_points``; descriptors are read from one
-    batched ``featurizer.feature_maps`` call over all views at those pixels. ``renderer`` (of the
+    batched ``featurizer.feature_maps`` call over all views at those pixels. With
+    ``cfg.crop_margin`` set, each view is featurised on the square crop around the object (as the
+    aligner featurises an instance), resized back to the view size. ``renderer`` (of the
     views' size) is created when not given. A view seeing nothing gets zero valid points.
     """
     cfg = cfg or PoolConfig()
@@ -173,7 +175,13 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
         sel = mat[: cfg.n_select_points] if cfg.n_select_points <= cfg.n_match_points else \
             fps(xyz, cfg.n_select_points, seed=cfg.background_seed)
         pix = np.stack([us, vs], axis=1).astype(np.float32)
-        images.append(out.rgb)
+        image = out.rgb
+        if cfg.crop_margin is not None and len(us):
+            # the same square crop around the object that the aligner takes around an instance
+            x0, y0, side = square_crop_box(out.instance == 1, cfg.crop_margin)
+            image = crop_padded(out.rgb, x0, y0, side)
+            pix = pix - np.array([x0, y0], np.float32)
+        images.append(image)
         pixel_sets.append((pix[sel], pix[mat]))
         xyz_sets.append(xyz[mat])
 
@@ -185,12 +193,16 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
     n_select = np.zeros(V, np.int32)
     n_match = np.zeros(V, np.int32)
     with torch.no_grad():
-        fmaps = featurizer.feature_maps(np.stack(images))
+        # crops differ in size, so featurise them one by one (exactly as featurize_points does)
+        same_size = len({im.shape for im in images}) == 1
+        fmaps = featurizer.feature_maps(np.stack(images)) if same_size else None
         for v, ((pix_s, pix_m), xyz) in enumerate(zip(pixel_sets, xyz_sets)):
             n_select[v], n_match[v] = len(pix_s), len(pix_m)
             if len(pix_s) + len(pix_m) == 0:
                 continue
-            desc = sample_feature_map(fmaps[v], np.concatenate([pix_s, pix_m]), size, size).cpu().numpy()
+            fmap = fmaps[v] if fmaps is not None else featurizer.feature_maps(images[v])[0]
+            h, w = images[v].shape[:2]
+            desc = sample_feature_map(fmap, np.concatenate([pix_s, pix_m]), w, h).cpu().numpy()
             # quantise once, here, so that save -> load gives back exactly these values
             desc = desc.astype(np.float16).astype(np.float32)
             select_desc[v, : len(pix_s)] = desc[: len(pix_s)]
