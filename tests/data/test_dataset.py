@@ -35,12 +35,13 @@ def test_round_trip(tmp_path):
     assert len(ds) == 1 and ds.frame_ids == ("000000",) and ds.info["split"] == "train"
     g = ds[0]
     np.testing.assert_array_equal(g.rgb, f.rgb)
-    np.testing.assert_array_equal(g.depth, f.depth)
-    np.testing.assert_array_equal(g.depth_gt, f.depth_gt)
+    np.testing.assert_allclose(g.depth, f.depth, atol=0.0005 + 1e-6)  # millimetres on disk
+    np.testing.assert_allclose(g.depth_gt, f.depth_gt, atol=0.0005 + 1e-6)
+    assert not np.allclose(g.depth, g.depth_gt)
     np.testing.assert_array_equal(g.instance_gt, f.instance_gt)
     assert g.masks.dtype == np.int32 and g.noc.dtype == np.float32
     np.testing.assert_array_equal(np.isnan(g.noc), np.isnan(f.noc))
-    np.testing.assert_allclose(g.noc[~np.isnan(f.noc)], f.noc[~np.isnan(f.noc)], atol=1e-3)  # float16 on disk
+    np.testing.assert_array_equal(g.noc[~np.isnan(f.noc)], f.noc[~np.isnan(f.noc)].astype(np.float16))
     assert [o.to_dict() for o in g.objects] == [o.to_dict() for o in f.objects]
     assert g.objects[1].inexact_cad and not g.objects[0].inexact_cad
     assert g.camera == f.camera
@@ -48,6 +49,23 @@ def test_round_trip(tmp_path):
     assert obs.mask.sum() == (f.instance_gt == 2).sum()
     with pytest.raises(InputError):
         g.observation(7)
+
+
+def test_encodings_are_exact_and_small():
+    from sufleca.data.dataset import decode_depth, decode_noc, encode_depth, encode_noc
+
+    yy, xx = np.mgrid[0:48, 0:64]
+    depth = (1.0 + 0.01 * xx + 0.02 * yy).astype(np.float32)
+    depth[5:9, 10:20] = 0
+    back = decode_depth(encode_depth(depth))
+    np.testing.assert_allclose(back, depth, atol=0.0005 + 1e-6)
+    assert np.all(back[5:9, 10:20] == 0) and np.all(back[depth > 0] > 0)
+    noc = np.stack([xx / 64, yy / 48, 0.5 + 0 * xx], -1).astype(np.float32)
+    noc[:10] = np.nan
+    out = decode_noc(encode_noc(noc))
+    np.testing.assert_array_equal(np.isnan(out), np.isnan(noc))
+    np.testing.assert_array_equal(out[10:], noc[10:].astype(np.float16).astype(np.float32))
+    assert decode_depth(encode_depth(np.array([[70.0, -1.0, np.nan]]))).tolist() == [[0.0, 0.0, 0.0]]
 
 
 def test_same_frame_same_bytes(tmp_path):

@@ -8,14 +8,20 @@ Layout of a dataset folder ``DIR``::
     DIR/frames/<frame_id>/rgb.png    (H,W,3) uint8 RGB image
     DIR/frames/<frame_id>/frame.npz  compressed arrays, written with fixed zip timestamps so that the
                                      same content gives the same bytes:
-                                       depth        (H,W) float32 metres, the INPUT depth (degraded
-                                                    when the split is degraded), 0 = invalid
-                                       depth_gt     (H,W) float32 metres, the clean rendered depth
+                                       depth_gt_mm_dx  the clean rendered depth (H,W)
+                                       depth_mm_dx     the INPUT depth (H,W) (degraded when the
+                                                       split is); absent when equal to depth_gt
                                        masks        (H,W) uint8 or int32 input instance map
                                                     (degraded masks when the split is), 0 = none
                                        instance_gt  (H,W) uint8 or int32 true visible instance map
-                                       noc          (H,W,3) float16 NOC of the GT CAD surface
-                                                    (METHOD §3), NaN where unannotated or rejected
+                                       noc_f16_dx   (3,H,W) NOC of the GT CAD surface (METHOD §3) as
+                                                    float16, NaN where unannotated or rejected
+                                     ``*_mm_dx``: depth in millimetres as uint16 (0 = invalid; like
+                                     ScanNet's depth PNGs: values are multiples of 1 mm, beyond
+                                     65.535 m invalid), ``*_dx``: each row stored as the differences
+                                     of its uint16 values (modulo 2^16; ``noc`` by the bit patterns of
+                                     its float16 values), which deflate compresses well; decoding
+                                     (a cumulative sum modulo 2^16) is exact.
     DIR/frames/<frame_id>/meta.json  frame_id, scene_id, camera (fx, fy, cx, cy, width, height),
                                      T_world_from_cam ({R, t, s}), objects: one entry per annotated
                                      instance with the fields of :class:`ObjectAnnotation`
@@ -37,8 +43,9 @@ import json
 import os
 import threading
 import zipfile
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -53,7 +60,6 @@ FORMAT_VERSION = 1
 CATEGORIES = ("bathtub", "bed", "bin", "bookshelf", "cabinet", "chair", "display", "sofa", "table")
 SYMMETRIES = ("__SYM_NONE", "__SYM_ROTATE_UP_2", "__SYM_ROTATE_UP_4", "__SYM_ROTATE_UP_INF")
 
-_ARRAYS = ("depth", "depth_gt", "masks", "instance_gt", "noc")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
@@ -113,7 +119,7 @@ class ObjectAnnotation:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], where: str = "object") -> "ObjectAnnotation":
+    def from_dict(cls, d: Mapping[str, Any], where: str = "object") -> ObjectAnnotation:
         try:
             return cls(
                 instance_id=int(d["instance_id"]),
@@ -200,6 +206,41 @@ def _index_dtype(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _row_delta(x: np.ndarray) -> np.ndarray:
+    """uint16 array (..., W) -> its row differences modulo 2^16 (uint16)."""
+    x = x.astype(np.int32)
+    return (np.diff(x, axis=-1, prepend=0) & 0xFFFF).astype(np.uint16)
+
+
+def _row_undelta(d: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_row_delta` (exact)."""
+    return (np.cumsum(d.astype(np.uint32), axis=-1) & 0xFFFF).astype(np.uint16)
+
+
+def encode_depth(depth: np.ndarray) -> np.ndarray:
+    """(H,W) float metres -> the on-disk ``*_mm_dx`` array (uint16 millimetres, row differences)."""
+    d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    mm = np.round(d * 1000.0)
+    mm[(mm < 0) | (mm > 65535)] = 0
+    return _row_delta(mm.astype(np.uint16))
+
+
+def decode_depth(data: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`encode_depth` -> (H,W) float32 metres (0 = invalid)."""
+    return (_row_undelta(data).astype(np.float32) / np.float32(1000.0)).astype(np.float32)
+
+
+def encode_noc(noc: np.ndarray) -> np.ndarray:
+    """(H,W,3) float -> the on-disk ``noc_f16_dx`` array (3,H,W) of float16 bit patterns, row differences."""
+    bits = np.ascontiguousarray(np.moveaxis(np.asarray(noc, dtype=np.float16), -1, 0)).view(np.uint16)
+    return _row_delta(bits)
+
+
+def decode_noc(data: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`encode_noc` -> (H,W,3) float32 (NaN kept)."""
+    return np.moveaxis(_row_undelta(data).view(np.float16), 0, -1).astype(np.float32)
+
+
 def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     """A deflate-compressed ``.npz`` with fixed entry timestamps (same arrays -> same bytes)."""
     buf = io.BytesIO()
@@ -233,12 +274,14 @@ def write_frame(root: str | os.PathLike, frame: Frame) -> Path:
     Image.fromarray(frame.rgb, "RGB").save(png, format="PNG", compress_level=6)
     _atomic_write(folder / "rgb.png", png.getvalue())
     arrays = {
-        "depth": frame.depth.astype(np.float32),
-        "depth_gt": frame.depth_gt.astype(np.float32),
+        "depth_gt_mm_dx": encode_depth(frame.depth_gt),
         "masks": _index_dtype(frame.masks),
         "instance_gt": _index_dtype(frame.instance_gt),
-        "noc": frame.noc.astype(np.float16),
+        "noc_f16_dx": encode_noc(frame.noc),
     }
+    depth_mm = encode_depth(frame.depth)
+    if not np.array_equal(depth_mm, arrays["depth_gt_mm_dx"]):
+        arrays["depth_mm_dx"] = depth_mm
     _atomic_write(folder / "frame.npz", _npz_bytes(arrays))
     _atomic_write(folder / "meta.json", json_bytes(frame.meta()))
     return folder
@@ -291,7 +334,10 @@ def read_frame(folder: str | os.PathLike) -> Frame:
     npz_path = folder / "frame.npz"
     try:
         with np.load(npz_path, allow_pickle=False) as z:
-            arrays = {name: z[name] for name in _ARRAYS}
+            depth_gt = decode_depth(z["depth_gt_mm_dx"])
+            depth = decode_depth(z["depth_mm_dx"]) if "depth_mm_dx" in z.files else depth_gt.copy()
+            arrays = {"depth": depth, "depth_gt": depth_gt, "masks": z["masks"], "instance_gt": z["instance_gt"],
+                      "noc": decode_noc(z["noc_f16_dx"])}
     except FileNotFoundError:
         raise InputError(f"{npz_path}: file not found") from None
     except KeyError as exc:

@@ -23,7 +23,8 @@ from __future__ import annotations
 import colorsys
 import dataclasses
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -104,6 +105,11 @@ def _outline(w: float, d: float, r: float, n_corner: int = 6) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64)
 
 
+_UNIT_BOX_V = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+_UNIT_BOX_F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],
+                        [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], dtype=np.int64)
+
+
 class _Parts:
     """Accumulates coloured triangle parts; ``key`` names the part's palette entry."""
 
@@ -125,32 +131,35 @@ class _Parts:
     def box(self, key: str, size, center, R: np.ndarray | None = None) -> None:
         """Axis-aligned box of ``size`` (3,) centred at ``center`` (3,), optionally rotated by R
         about its centre."""
-        T = np.eye(4)
+        h = np.maximum(np.asarray(size, float), 1e-4) / 2
+        V = _UNIT_BOX_V * h
         if R is not None:
-            T[:3, :3] = R
-        T[:3, 3] = center
-        self.add_trimesh(trimesh.creation.box(extents=np.maximum(np.asarray(size, float), 1e-4), transform=T), key)
+            V = V @ np.asarray(R).T
+        self.add(V + np.asarray(center, float), _UNIT_BOX_F, key)
 
     def rod(self, key: str, radius: float, p0, p1, sections: int = 16) -> None:
         """Cylinder of ``radius`` from point p0 to point p1."""
-        seg = np.asarray([p0, p1], dtype=np.float64)
-        self.add_trimesh(trimesh.creation.cylinder(radius=radius, segment=seg, sections=sections), key)
+        self.tapered_rod(key, radius, radius, p0, p1, sections)
 
     def tapered_rod(self, key: str, r0: float, r1: float, p0, p1, sections: int = 16) -> None:
-        """Truncated cone from p0 (radius r0) to p1 (radius r1)."""
+        """Closed truncated cone from p0 (radius r0) to p1 (radius r1)."""
         p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-        tm = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=sections)
-        v = tm.vertices.copy()
-        top = v[:, 2] > 0
-        rr = np.where(top, r1, r0)
-        v[:, 0] *= rr
-        v[:, 1] *= rr
-        v[:, 2] += 0.5
         axis = p1 - p0
         length = float(np.linalg.norm(axis))
-        v[:, 2] *= length
-        R = trimesh.geometry.align_vectors([0, 0, 1], axis / length)[:3, :3]
-        self.add(v @ R.T + p0, tm.faces, key)
+        z = axis / length
+        helper = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+        x = np.cross(z, helper)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        a = np.arange(sections) * (2 * math.pi / sections)
+        ring = np.cos(a)[:, None] * x + np.sin(a)[:, None] * y
+        V = np.vstack([p0 + r0 * ring, p1 + r1 * ring, p0, p1])
+        n = sections
+        i = np.arange(n)
+        j = (i + 1) % n
+        F = np.r_[np.c_[i, j, n + j], np.c_[i, n + j, n + i], np.c_[np.full(n, 2 * n), j, i],
+                  np.c_[np.full(n, 2 * n + 1), n + i, n + j]]
+        self.add(V, F, key)
 
     def sphere(self, key: str, radius: float, center, scale=(1.0, 1.0, 1.0), subdivisions: int = 1) -> None:
         tm = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
@@ -195,7 +204,7 @@ class _Parts:
         ib, it = ring(inner, yf, in_scale_floor), ring(inner, y1, top_scale)
         i = np.arange(n)
         j = (i + 1) % n
-        quad = lambda a, b: np.r_[np.c_[a + i, a + j, b + j], np.c_[a + i, b + j, b + i]]  # noqa: E731
+        quad = lambda a, b: np.r_[np.c_[a + i, a + j, b + j], np.c_[a + i, b + j, b + i]]
         V = np.vstack([ob, ot, it, ib, [[0, y0, 0], [0, yf, 0]]])
         F_out = np.r_[quad(0, n), quad(n, 2 * n), np.c_[np.full(n, 4 * n), j, i]]  # wall, rim, bottom
         F_in = np.r_[quad(2 * n, 3 * n), np.c_[np.full(n, 4 * n + 1), 3 * n + i, 3 * n + j]]  # wall, floor
@@ -230,7 +239,7 @@ def _family_color(family: str, rng: np.random.Generator) -> tuple[int, int, int]
     else:  # pragma: no cover - internal vocabulary
         raise InputError(f"unknown colour family {family!r}")
     r, g, b = colorsys.hsv_to_rgb(h, s, v)
-    return int(round(r * 255)), int(round(g * 255)), int(round(b * 255))
+    return round(r * 255), round(g * 255), round(b * 255)
 
 
 def _value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
@@ -292,8 +301,8 @@ def _textured_mesh(V: np.ndarray, F: np.ndarray, face_keys: np.ndarray, keys: li
                    rng: np.random.Generator, name: str, tile: int = 64) -> Mesh:
     """Box-projected UVs into a texture atlas with one patterned tile per palette key."""
     nk = len(keys)
-    cols = int(math.ceil(math.sqrt(nk)))
-    rows = int(math.ceil(nk / cols))
+    cols = math.ceil(math.sqrt(nk))
+    rows = math.ceil(nk / cols)
     atlas = np.zeros((rows * tile, cols * tile, 3), dtype=np.uint8)
     for k, key in enumerate(keys):
         r, c = divmod(k, cols)
