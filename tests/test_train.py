@@ -324,3 +324,17 @@ def test_cli_train(data, tmp_path, capsys):
     p.write_text("train_data: x\nbogus: 1\n")
     assert main(["train", str(p)]) == 2
     assert "bogus" in capsys.readouterr().err
+
+
+def test_crop_cache_round_trip(data, tmp_path):
+    from sufleca.train import crop_set_from_dataset
+    a = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, cache_dir=tmp_path, progress=False)
+    files = list(tmp_path.glob("crops_*.pt"))
+    assert len(files) == 1
+    b = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, cache_dir=tmp_path, progress=False)
+    assert a.sources == b.sources and a.context == b.context
+    for name in ("rgb", "noc", "inst", "sym"):
+        assert torch.equal(getattr(a, name).nan_to_num(7) if name == "noc" else getattr(a, name),
+                           getattr(b, name).nan_to_num(7) if name == "noc" else getattr(b, name))
+    crop_set_from_dataset(data[1], 64, 0.15, 1.0, 50, cache_dir=tmp_path, progress=False)
+    assert len(list(tmp_path.glob("crops_*.pt"))) == 2  # other settings, other key

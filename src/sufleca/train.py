@@ -19,6 +19,7 @@ on the CPU, nccl on CUDA); each rank reads its share through a ``DistributedSamp
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -84,6 +85,8 @@ class TrainConfig(ConfigBase):
     device: str = "cpu"
     log_every: int = 20
     checkpoint_every: int = 200  # steps between checkpoints (and at each epoch end)
+    data_workers: int = 1  # processes reading frames and cutting crops
+    cache_dir: str | None = None  # crop cache folder; None = <out_dir>/cache
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -98,6 +101,7 @@ class TrainConfig(ConfigBase):
         _check(0 <= self.jitter_shift < 0.5, n, "jitter_shift", self.jitter_shift, "must be in [0, 0.5)")
         _check(0 <= self.color_jitter < 1, n, "color_jitter", self.color_jitter, "must be in [0, 1)")
         _check(self.num_threads >= 1, n, "num_threads", self.num_threads, "must be >= 1")
+        _check(self.data_workers >= 1, n, "data_workers", self.data_workers, "must be >= 1")
         _check(self.loss_size is None or self.loss_size >= 4, n, "loss_size", self.loss_size, "must be >= 4")
         _check(self.max_steps is None or self.max_steps >= 1, n, "max_steps", self.max_steps, "must be >= 1")
 
@@ -186,30 +190,37 @@ def _object_mask(frame: Any, instance_id: int) -> np.ndarray:
 
 
 def crop_frame_object(frame: Any, instance_id: int, margin: float, context: float,
-                      side: int) -> dict[str, Any] | None:
+                      side: int, noc_filled: np.ndarray | None = None) -> dict[str, Any] | None:
     """The context crop around one object of a frame, or None when its mask is empty.
 
     The square box of ``square_crop_box(mask, margin)`` grown about its centre by ``context``
     (>= 1) is cut (zero / NaN padded outside the image) and resized to ``side``: RGB bilinear with
-    antialiasing, NOC and instances nearest. Local instance indices number the annotated objects
-    visible in the crop (the target first).
+    antialiasing (as ``images_to_tensor``), NOC and instances nearest. Local instance indices number
+    the annotated objects visible in the crop (the target first). ``noc_filled``: the frame's NOC
+    with NaN replaced by -1 (computed when not given).
     """
     mask = _object_mask(frame, instance_id)
     if not mask.any():
         return None
+    if noc_filled is None:
+        noc_filled = np.nan_to_num(np.asarray(frame.noc, dtype=np.float32), nan=-1.0)
     x0, y0, s = square_crop_box(mask, margin)
     sc = round(s * context)
     cx0 = round(x0 + s / 2 - sc / 2)
     cy0 = round(y0 + s / 2 - sc / 2)
+    H, W = mask.shape
     rgb = crop_padded(np.asarray(frame.rgb), cx0, cy0, sc)
-    ids = crop_padded(np.asarray(frame.instance_gt, dtype=np.int32), cx0, cy0, sc)
-    noc = crop_padded(np.nan_to_num(np.asarray(frame.noc, dtype=np.float32), nan=-1.0), cx0, cy0, sc)
-    inside = crop_padded(np.ones(np.asarray(frame.rgb).shape[:2], dtype=bool), cx0, cy0, sc)
-    noc[~inside] = -1.0
     rgb_t = images_to_tensor(rgb, side)[0].mul(255).round().clamp(0, 255).to(torch.uint8)
-    idx = torch.from_numpy(np.linspace(0, sc - 1, side) + 0.5).long().clamp(0, sc - 1)  # nearest
-    ids_s = torch.from_numpy(ids)[idx][:, idx]
-    noc_s = torch.from_numpy(noc)[idx][:, idx]  # (side,side,3)
+    # nearest samples of the crop at the output grid (pixel centres), read straight from the frame
+    pos = (np.arange(side) + 0.5) * (sc / side) - 0.5
+    pix = np.clip(np.round(pos), 0, sc - 1).astype(np.int64)
+    ys, xs = cy0 + pix, cx0 + pix
+    inside = ((ys >= 0) & (ys < H))[:, None] & ((xs >= 0) & (xs < W))[None, :]
+    yi, xi = np.clip(ys, 0, H - 1), np.clip(xs, 0, W - 1)
+    ids_s = torch.from_numpy(np.where(inside, np.asarray(frame.instance_gt)[yi][:, xi], 0).astype(np.int64))
+    noc_np = noc_filled[yi][:, xi]
+    noc_np[~inside] = -1.0
+    noc_s = torch.from_numpy(np.ascontiguousarray(noc_np))  # (side,side,3)
     sym_by_id = {o.instance_id: symmetry_order(o.symmetry) for o in frame.objects}
     order = [instance_id] + [i for i in sym_by_id if i != instance_id]
     local = torch.full((side, side), -1, dtype=torch.int8)
@@ -230,6 +241,36 @@ def crop_frame_object(frame: Any, instance_id: int, margin: float, context: floa
     return {"rgb": rgb_t, "noc": noc_s.permute(2, 0, 1).to(torch.float16), "inst": local, "sym": sym}
 
 
+def frame_crops(frame: Any, input_size: int, margin: float, context: float,
+                min_object_pixels: int) -> list[dict[str, Any]]:
+    """Crops (``crop_frame_object``) of every annotated object of one frame with at least
+    ``min_object_pixels`` annotated pixels inside its input mask; each gets ``source``."""
+    side = round(input_size * context)
+    noc = np.asarray(frame.noc, dtype=np.float32)
+    annotated = np.isfinite(noc).all(axis=-1)
+    filled = np.nan_to_num(noc, nan=-1.0)
+    gt = np.asarray(frame.instance_gt)
+    out = []
+    for obj in frame.objects:
+        mask = _object_mask(frame, obj.instance_id)
+        if int((mask & annotated & (gt == obj.instance_id)).sum()) < min_object_pixels:
+            continue
+        c = crop_frame_object(frame, obj.instance_id, margin, context, side, filled)
+        if c is None or not bool((c["inst"] == 0).any()):
+            continue
+        c["source"] = (str(frame.frame_id), int(obj.instance_id))
+        out.append(c)
+    return out
+
+
+def _stack(crops: list[dict[str, Any]], context: float, desc: str, min_object_pixels: int) -> CropSet:
+    if not crops:
+        raise InputError(f"{desc}: no object with at least {min_object_pixels} annotated pixels")
+    return CropSet(torch.stack([c["rgb"] for c in crops]), torch.stack([c["noc"] for c in crops]),
+                   torch.stack([c["inst"] for c in crops]), torch.stack([c["sym"] for c in crops]),
+                   torch.zeros(len(crops), dtype=torch.int8), [c["source"] for c in crops], context)
+
+
 def build_crop_set(frames: Sequence[Any], input_size: int, margin: float, context: float,
                    min_object_pixels: int, desc: str = "crops", progress: bool = True) -> CropSet:
     """Crops of every annotated object with at least ``min_object_pixels`` annotated mask pixels.
@@ -237,24 +278,71 @@ def build_crop_set(frames: Sequence[Any], input_size: int, margin: float, contex
     frames: a sequence of ``data.dataset.Frame`` (or objects with its fields). ``context = 1``
     gives exactly the pipeline's crops (validation); > 1 leaves room for box jitter (training).
     """
-    side = round(input_size * context)
-    rgb, noc, inst, sym, tgt, sources = [], [], [], [], [], []
+    crops: list[dict[str, Any]] = []
     for frame in tqdm(frames, desc=desc, disable=not progress, leave=False):
-        annotated = np.isfinite(np.asarray(frame.noc)).all(axis=-1)
-        for obj in frame.objects:
-            mask = _object_mask(frame, obj.instance_id)
-            if int((mask & annotated & (np.asarray(frame.instance_gt) == obj.instance_id)).sum()) < min_object_pixels:
-                continue
-            c = crop_frame_object(frame, obj.instance_id, margin, context, side)
-            if c is None or not bool((c["inst"] == 0).any()):
-                continue
-            rgb.append(c["rgb"]); noc.append(c["noc"]); inst.append(c["inst"]); sym.append(c["sym"])
-            tgt.append(0)
-            sources.append((str(frame.frame_id), int(obj.instance_id)))
-    if not rgb:
-        raise InputError(f"{desc}: no object with at least {min_object_pixels} annotated pixels")
-    return CropSet(torch.stack(rgb), torch.stack(noc), torch.stack(inst), torch.stack(sym),
-                   torch.tensor(tgt, dtype=torch.int8), sources, context)
+        crops.extend(frame_crops(frame, input_size, margin, context, min_object_pixels))
+    return _stack(crops, context, desc, min_object_pixels)
+
+
+_WORKER_DS: Any = None
+
+
+def _init_crop_worker(root: str, threads: int) -> None:
+    global _WORKER_DS
+    from .data.dataset import FrameDataset
+
+    torch.set_num_threads(threads)
+    _WORKER_DS = FrameDataset(root)
+
+
+def _crop_job(args: tuple[int, int, float, float, int]) -> list[dict[str, Any]]:
+    i, input_size, margin, context, min_px = args
+    return frame_crops(_WORKER_DS[i], input_size, margin, context, min_px)
+
+
+def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, context: float,
+                          min_object_pixels: int, limit: int | None = None, workers: int = 1,
+                          cache_dir: str | Path | None = None, desc: str = "crops",
+                          progress: bool = True) -> CropSet:
+    """``build_crop_set`` over a ``FrameDataset`` folder, reading frames in ``workers`` processes.
+
+    With ``cache_dir`` the result is stored there (``torch.save``) under a key of the dataset header,
+    the crop settings and ``limit``, and reused when the key matches.
+    """
+    from .data.dataset import FrameDataset
+
+    ds = FrameDataset(root)
+    n = len(ds) if limit is None else min(limit, len(ds))
+    key_src = json.dumps({"info": ds.info, "input_size": input_size, "margin": margin, "context": context,
+                          "min_px": min_object_pixels, "n": n, "v": 1}, sort_keys=True, default=str)
+    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
+    cache = Path(cache_dir) / f"crops_{key}.pt" if cache_dir is not None else None
+    if cache is not None and cache.is_file():
+        blob = torch.load(cache, map_location="cpu", weights_only=True)
+        return CropSet(blob["rgb"], blob["noc"], blob["inst"], blob["sym"], blob["target"],
+                       [(str(a), int(b)) for a, b in blob["sources"]], float(blob["context"]))
+    crops: list[dict[str, Any]] = []
+    jobs = [(i, input_size, margin, context, min_object_pixels) for i in range(n)]
+    bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
+    if workers <= 1:
+        for i in range(n):
+            crops.extend(frame_crops(ds[i], input_size, margin, context, min_object_pixels))
+            bar.update(1)
+    else:
+        ctx = torch.multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_crop_worker, initargs=(str(root), 1)) as pool:
+            for res in pool.imap(_crop_job, jobs, chunksize=4):
+                crops.extend(res)
+                bar.update(1)
+    bar.close()
+    cs = _stack(crops, context, desc, min_object_pixels)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+        torch.save({"rgb": cs.rgb, "noc": cs.noc, "inst": cs.inst, "sym": cs.sym, "target": cs.target,
+                    "sources": [list(x) for x in cs.sources], "context": cs.context}, tmp)
+        tmp.replace(cache)
+    return cs
 
 
 def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size: int,
@@ -417,14 +505,6 @@ def train_context(cfg: TrainConfig) -> float:
     return 1 + cfg.jitter_scale + 2 * cfg.jitter_shift + 0.02
 
 
-def _load_frames(root: str, limit: int | None) -> Sequence[Any]:
-    from .data.dataset import FrameDataset
-
-    ds = FrameDataset(root)
-    n = len(ds) if limit is None else min(limit, len(ds))
-    return [ds[i] for i in range(n)]
-
-
 def _step_generator(seed: int, step: int, rank: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + step * 7919 + rank * 104_729) % (2**63))
 
@@ -450,15 +530,17 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
     random.seed(cfg.seed)
     mcfg = cfg.model
     show = progress and rank == 0
+    cache_dir = cfg.cache_dir if cfg.cache_dir is not None else out / "cache"
     if train_crops is None:
         if not cfg.train_data:
             raise ConfigError("TrainConfig.train_data: a dataset folder is required")
-        train_crops = build_crop_set(_load_frames(cfg.train_data, cfg.max_train_frames), mcfg.input_size,
-                                     cfg.crop_margin, train_context(cfg),
-                                     cfg.min_object_pixels, desc="train crops", progress=show)
+        train_crops = crop_set_from_dataset(cfg.train_data, mcfg.input_size, cfg.crop_margin, train_context(cfg),
+                                            cfg.min_object_pixels, cfg.max_train_frames, cfg.data_workers,
+                                            cache_dir, desc="train crops", progress=show)
     if val_crops is None and cfg.val_data:
-        val_crops = build_crop_set(_load_frames(cfg.val_data, cfg.max_val_frames), mcfg.input_size,
-                                   cfg.crop_margin, 1.0, cfg.min_object_pixels, desc="val crops", progress=show)
+        val_crops = crop_set_from_dataset(cfg.val_data, mcfg.input_size, cfg.crop_margin, 1.0,
+                                          cfg.min_object_pixels, cfg.max_val_frames, cfg.data_workers,
+                                          cache_dir, desc="val crops", progress=show)
     loss_size = cfg.loss_size or mcfg.input_size // 2
 
     model = FeatureModel(mcfg, with_noc_head=True).to(device)

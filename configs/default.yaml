@@ -1,0 +1,36 @@
+# The shipped default feature model (src/sufleca/assets/default_model.pt):
+#   sufleca data make --split train --n 2500 --seed 1 --degrade mono --out ../datasets/train
+#   sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
+#   OMP_WAIT_POLICY=PASSIVE sufleca train configs/default.yaml
+# Paths are relative to the working directory (the repository root). The small CNN trains from
+# scratch, end to end; the learning rate is higher than METHOD §2's 1.1e-4 (which is for a frozen
+# pretrained encoder with only the DPT head trained): a from-scratch CNN needs ~1e-3 with AdamW.
+train_data: ../datasets/train
+val_data: ../datasets/val
+out_dir: runs/default
+model:
+  encoder: small_cnn
+  input_size: 128
+  dim: 64
+  n_bins: 32
+  hidden: 64
+  noc_hidden: 128
+  cnn_channels: [32, 64, 128, 192]
+  cnn_blocks: [1, 2, 2, 1]
+epochs: 8
+batch_size: 32
+lr_start: 1.0e-6
+lr_peak: 1.0e-3
+lr_end: 1.0e-6
+warmup_epochs: 1.0
+weight_decay: 3.0e-5
+noc_lambda: 0.33
+crop_margin: 0.15
+jitter_scale: 0.1
+jitter_shift: 0.08
+color_jitter: 0.25
+min_object_pixels: 500
+seed: 0
+num_threads: 2
+device: cpu
+checkpoint_every: 200
