@@ -182,6 +182,26 @@ def test_align_many_is_used_once_per_frame(ds, tmp_path):
     assert a.batches == 3 and a.calls == 6
 
 
+class PoolingOracle(OracleAligner):
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.events = []
+
+    def pool_for(self, cad):
+        self.events.append(("pool", cad.name))
+
+    def align(self, observation, cad):
+        self.events.append(("align", cad.name))
+        return super().align(observation, cad)
+
+
+def test_render_pools_are_built_before_timed_alignment(ds, tmp_path):
+    a = PoolingOracle(ds)
+    export_predictions(ds, a, "full", tmp_path / "e.jsonl", progress=False)
+    assert a.events[0][0] == "pool" and [e[0] for e in a.events].count("pool") == 1  # one CAD file
+    assert [e[0] for e in a.events[1:]] == ["align"] * 6
+
+
 def test_limit_and_missing_predictions(ds, tmp_path):
     gt = gt_index(ds, limit=3)
     assert [g.key for g in gt] == ["000000/1", "000000/2", "000001/1"]
@@ -259,3 +279,19 @@ def test_bench_cli_errors(tmp_path, capsys):
     assert "not a folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["bench", "synthetic", "--data", "x", "--out", "y", "--variant", "best"])
+
+
+@pytest.mark.slow
+def test_real_aligner_through_the_factory(ds, tmp_path):
+    """The runner with ``pipeline.Aligner`` (training-free random features): the contract holds and
+    the tiny masks (< 500 pixels) give a defined failure status, not an exception."""
+    from sufleca.eval.benchmark import make_aligner_factory
+
+    factory = make_aligner_factory("random", pool_cache=tmp_path / "pools")
+    summary = run_benchmark(ds, tmp_path / "out", ["full", "mutual_knn"], aligner_factory=factory,
+                            progress=False, plot=False)
+    full, mk = summary["variants"]["full"], summary["variants"]["mutual_knn"]
+    assert full["status_counts"] == {"insufficient_observation": 6} and full["inst_acc"] == 0.0
+    assert full["config_hash"] and full["config_hash"] != mk["config_hash"]
+    recs = read_export(tmp_path / "out" / "exports" / "full.jsonl")
+    assert {r["config_hash"] for r in recs} == {full["config_hash"]}

@@ -10,7 +10,8 @@ Two phases, as in glue-factory's ``eval_pipeline``:
    (``status``, ``R``, ``t``, ``s``, ``fit_score``, ``timings_ms``, ...). Lines are flushed one by one,
    so an interrupted export is resumed. An existing export whose hash and dataset match is reused;
    a stale one (another hash or dataset) is rebuilt, or refused with ``StaleCacheError`` when
-   ``on_stale="error"``.
+   ``on_stale="error"``. An aligner with ``pool_for(cad)`` (``pipeline.Aligner``) gets its render
+   pools built first, so that the per-instance timings exclude that offline step.
 2. **Score** (:func:`score_variant`): per-instance errors against the GT ``T_cam_from_cad`` (rotation
    minimised over the GT CAD's symmetry), the 20 cm / 20° / 20% test, accuracy per category, the
    category average over the categories present and the instance average. Every GT instance counts;
@@ -244,6 +245,11 @@ def export_predictions(dataset: Any, aligner: AlignerLike, variant: str, path: s
     by_frame: dict[int, list[GTRecord]] = {}
     for g in todo:
         by_frame.setdefault(g.frame_index, []).append(g)
+    if todo and hasattr(aligner, "pool_for"):
+        # the render pools are an offline step (METHOD §4): build them before any timed alignment
+        meshes = sorted({g.mesh_file for g in todo})
+        for mf in tqdm(meshes, desc=f"render pools {variant}", unit="cad", disable=not progress, file=sys.stderr):
+            aligner.pool_for(dataset.load_mesh(mf))
     if todo:
         with p.open("a") as fh, tqdm(total=len(todo), desc=f"export {variant}", unit="inst",
                                      disable=not progress, file=sys.stderr) as bar:

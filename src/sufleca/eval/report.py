@@ -17,7 +17,8 @@ from .protocol import Evaluation
 
 
 def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 1) -> str:
-    """A markdown table; floats with ``digits`` decimals, ``None`` and inf as "-" and "inf"."""
+    """A markdown table; floats with ``digits`` decimals, ``None`` and inf as "-" and "inf"; numeric
+    columns right-aligned, the others left-aligned."""
     def cell(x: Any) -> str:
         if x is None:
             return "-"
@@ -28,11 +29,13 @@ def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: 
         return str(x)
 
     body = [[cell(x) for x in r] for r in rows]
+    numeric = [all(isinstance(r[i], (int, float)) or r[i] is None for r in rows) if rows else False
+               for i in range(len(headers))]
     widths = [max(len(str(h)), *(len(r[i]) for r in body)) if body else len(str(h)) for i, h in enumerate(headers)]
     lines = ["| " + " | ".join(str(h).ljust(w) for h, w in zip(headers, widths)) + " |",
              "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     for r in body:
-        lines.append("| " + " | ".join((c.ljust(w) if i == 0 else c.rjust(w))
+        lines.append("| " + " | ".join((c.rjust(w) if numeric[i] else c.ljust(w))
                                        for i, (c, w) in enumerate(zip(r, widths))) + " |")
     return "\n".join(lines)
 
