@@ -85,6 +85,16 @@ def test_batch_matches_single_solver():
         if single is not None:
             _close(single, R[b], s[b], t[b], 1e-12)
     assert not valid[3] and not valid[5] and valid.sum() >= B - 6
+    # the index form on one flat match set gives the same rows
+    flat_p, flat_q = P.reshape(-1, 3), Q.reshape(-1, 3)
+    idx = np.arange(B * m).reshape(B, m)[::-1].copy()
+    R2, s2, t2, valid2 = pr.fit_anisotropic_samples(flat_p, flat_q, idx)
+    np.testing.assert_array_equal(valid2, valid[::-1])
+    np.testing.assert_allclose(R2[valid2], R[::-1][valid2], atol=1e-12)
+    np.testing.assert_allclose(s2[valid2], s[::-1][valid2], atol=1e-12)
+    np.testing.assert_allclose(t2[valid2], t[::-1][valid2], atol=1e-12)
+    with pytest.raises(InputError):
+        pr.fit_anisotropic_samples(flat_p, flat_q, idx + B * m)
 
 
 @pytest.mark.parametrize("weighted, noise, n, hard", [(False, 0.01, 60, False), (True, 0.01, 60, False),
@@ -172,12 +182,16 @@ def test_polar_rotation_is_closest_rotation():
     rng = np.random.default_rng(9)
     R = np.empty((3, 3))
     scratch = [np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty((3, 3))]
-    for _ in range(200):
-        A = rng.normal(size=(3, 3))
+    for k in range(300):
+        A = rng.normal(size=(3, 3))  # det < 0 about half the time
+        if k % 3 == 2:  # rank 2: a rotation still exists; rejected unless tol = 0
+            U, S, Vt = np.linalg.svd(A)
+            A = U @ np.diag([S[0], S[1], 0.0]) @ Vt
+            assert not pr._polar_rotation(A, 1e-6, R, *scratch)
         U, _, Vt = np.linalg.svd(A)
         d = np.sign(np.linalg.det(U @ Vt))
         expected = U @ np.diag([1.0, 1.0, d]) @ Vt
-        assert pr._polar_rotation(A, 1e-9, R, *scratch)
+        assert pr._polar_rotation(A, 0.0 if k % 3 == 2 else 1e-9, R, *scratch)
         np.testing.assert_allclose(R, expected, atol=1e-9)
 
 

@@ -34,6 +34,7 @@ from ..types import Transform9D
 
 # Numerical degeneracy of the single-problem solvers: a centred point set whose thinnest direction
 # is below this fraction of its widest (ratio of singular values) is treated as coplanar/collinear.
+# The tests work on Gram matrices (squared singular values), so ratios below ~1e-7 are not resolved.
 DEFAULT_DEGENERACY_TOL = 1e-6
 
 
@@ -215,10 +216,11 @@ def _polar_rotation(A, tol, R, G, lam, V, T):
 
 
 @numba.njit(cache=True)
-def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
-    """Weighted linear 9D solver for B problems: P, Q (B,m,3), W (B,m) -> R (B,3,3), s, t (B,3)."""
-    B = P.shape[0]
-    m = P.shape[1]
+def _aniso_batch_kernel(P, Q, W, idx, tol, R_out, s_out, t_out, valid_out):
+    """Weighted linear 9D solver for B problems: points P, Q (N,3), weights W (N,), samples idx (B,m)
+    -> R (B,3,3), s, t (B,3), valid (B,)."""
+    B = idx.shape[0]
+    m = idx.shape[1]
     C = np.empty((3, 3))
     CQ = np.empty((3, 3))
     M = np.empty((3, 3))
@@ -231,6 +233,8 @@ def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
     lam = np.empty(3)
     pbar = np.empty(3)
     qbar = np.empty(3)
+    pc = np.empty(3)
+    qc = np.empty(3)
     for b in range(B):
         valid_out[b] = False
         for i in range(3):
@@ -245,7 +249,7 @@ def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
             pbar[i] = 0.0
             qbar[i] = 0.0
         for k in range(m):
-            w = W[b, k]
+            w = W[idx[b, k]]
             if not math.isfinite(w) or w < 0.0:
                 finite = False
                 break
@@ -253,8 +257,8 @@ def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
                 npos += 1
             sw += w
             for i in range(3):
-                pi = P[b, k, i]
-                qi = Q[b, k, i]
+                pi = P[idx[b, k], i]
+                qi = Q[idx[b, k], i]
                 if not (math.isfinite(pi) and math.isfinite(qi)):
                     finite = False
                 pbar[i] += w * pi
@@ -269,16 +273,18 @@ def _aniso_batch_kernel(P, Q, W, tol, R_out, s_out, t_out, valid_out):
                 CQ[i, j] = 0.0
                 M[i, j] = 0.0
         for k in range(m):
-            w = W[b, k]
+            n = idx[b, k]
+            w = W[n]
             for i in range(3):
-                pi = P[b, k, i] - pbar[i]
-                qi = Q[b, k, i] - qbar[i]
+                pc[i] = P[n, i] - pbar[i]
+                qc[i] = Q[n, i] - qbar[i]
+            for i in range(3):
+                wp = w * pc[i]
+                wq = w * qc[i]
                 for j in range(3):
-                    pj = P[b, k, j] - pbar[j]
-                    qj = Q[b, k, j] - qbar[j]
-                    C[i, j] += w * pi * pj
-                    CQ[i, j] += w * qi * qj
-                    M[i, j] += w * qi * pj
+                    C[i, j] += wp * pc[j]
+                    CQ[i, j] += wq * qc[j]
+                    M[i, j] += wq * pc[j]
         # degeneracy of the source and target sets (collinear / coplanar within tol)
         if _sym_eigvals3_ratio(C) <= tol * tol or _sym_eigvals3_ratio(CQ) <= tol * tol:
             continue
@@ -381,21 +387,45 @@ def fit_anisotropic_batch(P: np.ndarray, Q: np.ndarray, tol: float = DEFAULT_DEG
     P: (B,m,3) source points (CAD frame); Q: (B,m,3) target points (camera frame); convention
     ``Q[b] ≈ R[b] diag(s[b]) P[b] + t[b]``. Returns ``R (B,3,3), s (B,3), t (B,3), valid (B,) bool``;
     rows with ``valid = False`` (fewer than 4 points, NaN/inf, source or target set collinear or
-    coplanar, i.e. singular-value ratio of the centred set <= ``tol``, a non-positive scale) hold NaN.
+    coplanar, i.e. singular-value ratio of the centred set <= ``tol``, a linear map with singular-value
+    ratio <= ``tol``, a non-positive scale) hold NaN.
     """
-    P = np.ascontiguousarray(P, dtype=np.float64)
-    Q = np.ascontiguousarray(Q, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
     if P.ndim != 3 or P.shape[2] != 3:
         raise InputError(f"P: expected shape Bxmx3, got {P.shape}")
     if Q.shape != P.shape:
         raise InputError(f"Q: expected shape {P.shape} like P, got {Q.shape}")
     B, m = P.shape[:2]
+    idx = np.arange(B * m, dtype=np.int64).reshape(B, m)
+    return fit_anisotropic_samples(P.reshape(B * m, 3), Q.reshape(B * m, 3), idx, tol)
+
+
+def fit_anisotropic_samples(p: np.ndarray, q: np.ndarray, samples: np.ndarray,
+                            tol: float = DEFAULT_DEGENERACY_TOL
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``fit_anisotropic_batch`` on index samples of one match set (no gathered copies).
+
+    p: (N,3) source points (CAD frame); q: (N,3) target points (camera frame); samples: (B,m) int
+    indices into them; problem b is ``q[samples[b]] ≈ R[b] diag(s[b]) p[samples[b]] + t[b]``.
+    Returns ``R (B,3,3), s (B,3), t (B,3), valid (B,) bool`` as ``fit_anisotropic_batch``.
+    """
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or q.shape != p.shape:
+        raise InputError(f"p, q: expected two Nx3 arrays, got {p.shape} and {q.shape}")
+    idx = np.ascontiguousarray(samples, dtype=np.int64)
+    if idx.ndim != 2:
+        raise InputError(f"samples: expected shape Bxm, got {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= p.shape[0]):
+        raise InputError(f"samples: indices outside [0, {p.shape[0]})")
+    B = idx.shape[0]
     R = np.empty((B, 3, 3))
     s = np.empty((B, 3))
     t = np.empty((B, 3))
     valid = np.zeros(B, dtype=np.bool_)
     if B:
-        _aniso_batch_kernel(P, Q, np.ones((B, m)), float(tol), R, s, t, valid)
+        _aniso_batch_kernel(p, q, np.ones(p.shape[0]), idx, float(tol), R, s, t, valid)
     return R, s, t, valid
 
 
@@ -416,8 +446,8 @@ def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     if p.shape[0] < 4:
         return None
     R, s, t, valid = np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 3)), np.zeros(1, np.bool_)
-    _aniso_batch_kernel(np.ascontiguousarray(p[None]), np.ascontiguousarray(q[None]),
-                        np.ascontiguousarray(w[None]), float(tol), R, s, t, valid)
+    _aniso_batch_kernel(np.ascontiguousarray(p), np.ascontiguousarray(q), np.ascontiguousarray(w),
+                        np.arange(p.shape[0], dtype=np.int64)[None], float(tol), R, s, t, valid)
     if not valid[0]:
         return None
     return Transform9D(R[0], t[0], s[0])

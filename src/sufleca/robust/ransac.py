@@ -13,7 +13,7 @@ Algorithm (``ransac_9d``)
   samples until the pool holds all matches; ties keep the input order); ``"uniform"`` draws from
   all matches. Without weights sampling is uniform. Samples are drawn without replacement by Floyd's
   algorithm from a ``numpy.random.default_rng(seed)`` stream, so results are deterministic.
-- Hypotheses: the linear solver ``fit_anisotropic_batch`` (METHOD §5.10) on ``batch_size`` samples at
+- Hypotheses: the linear solver ``fit_anisotropic_samples`` (METHOD §5.10) on ``batch_size`` samples at
   once; a hypothesis is rejected when a sample is collinear/coplanar (singular-value ratio of the
   centred source or target sample below ``degeneracy_tol``), a scale lies outside
   ``[min_scale, max_scale]`` or ``max(s)/min(s) >= max_aspect``.
@@ -46,7 +46,7 @@ import numpy as np
 
 from ..config import RansacConfig
 from ..errors import InputError
-from ..geometry.procrustes import fit_anisotropic_batch, refit_anisotropic
+from ..geometry.procrustes import fit_anisotropic_samples, refit_anisotropic
 from ..types import Transform9D
 
 MAGSAC_K = 3.368  # sqrt(chi2.ppf(0.99, df=3)): 0.99 quantile of the χ distribution, 3 dof
@@ -319,8 +319,7 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
         b = min(B, cfg.max_iterations - n_it)
         u = rng.random((b, m))
         st_t, st_n = _sample_kernel(order, u, tprime, st_t, st_n, prosac, idx[:b])
-        sel = idx[:b]
-        Rb, sb, tb, valid = fit_anisotropic_batch(p[sel], q[sel], tol=cfg.degeneracy_tol)
+        Rb, sb, tb, valid = fit_anisotropic_samples(p, q, idx[:b], tol=cfg.degeneracy_tol)
         _score_kernel(Rb, sb, tb, valid, p, q, thr2, magsac, cfg.min_scale, cfg.max_scale,
                       cfg.max_aspect, score[:b], ninl[:b])
         n_it += b
