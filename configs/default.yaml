@@ -14,15 +14,15 @@ model:
   dim: 64
   n_bins: 32
   hidden: 64
-  noc_hidden: 128
+  noc_hidden: 64
   cnn_channels: [32, 64, 128, 192]
   cnn_blocks: [1, 2, 2, 1]
-epochs: 8
+epochs: 4
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 1.0e-3
 lr_end: 1.0e-6
-warmup_epochs: 1.0
+warmup_epochs: 0.25
 weight_decay: 3.0e-5
 noc_lambda: 0.33
 crop_margin: 0.15
@@ -30,7 +30,9 @@ jitter_scale: 0.1
 jitter_shift: 0.08
 color_jitter: 0.25
 min_object_pixels: 500
+loss_size: 32
 seed: 0
 num_threads: 2
 device: cpu
-checkpoint_every: 200
+checkpoint_every: 100
+data_workers: 2

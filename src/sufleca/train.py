@@ -498,6 +498,7 @@ class TrainResult:
     model_path: Path
     best_model_path: Path | None
     wall_s: float
+    rank: int = 0
 
 
 def train_context(cfg: TrainConfig) -> float:
@@ -562,6 +563,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
     step = 0
     history: list[dict[str, Any]] = []
     best: dict[str, float] | None = None
+    wall_before = 0.0  # training time of the runs this one resumes
     if resume is not None:
         ck = load_checkpoint(resume)
         model.load_state_dict(ck["model"], strict=True)
@@ -570,6 +572,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
         step = int(ck["step"])
         history = list(ck["extra"].get("history", []))
         best = ck["extra"].get("best")
+        wall_before = float(ck["extra"].get("wall_s", 0.0))
         _set_rng_state(ck["rng"])
     net: nn.Module = model
     if world_size > 1:
@@ -584,9 +587,12 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
 
     ckpt_path = out / "checkpoint.pt"
 
+    def wall() -> float:
+        return wall_before + time.time() - t_start
+
     def epoch_end(epoch: int, stats: dict[str, float]) -> None:
         nonlocal best
-        rec: dict[str, Any] = {"epoch": epoch, "step": step, "wall_s": round(time.time() - t_start, 1), **stats}
+        rec: dict[str, Any] = {"epoch": epoch, "step": step, "wall_s": round(wall(), 1), **stats}
         if val_crops is not None:
             v = evaluate_noc(model, val_crops, device=device)
             rec["val"] = v
@@ -632,14 +638,15 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
                                     lr=f"{optimizer.param_groups[0]['lr']:.2e}")
             if rank == 0 and cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0 and step < total:
                 save_checkpoint(ckpt_path, model, optimizer, scheduler, step, cfg,
-                                {"history": history, "best": best})
+                                {"history": history, "best": best, "wall_s": wall()})
         if step % steps_per_epoch == 0 or step >= total:
             stats = {"loss": run_loss / max(run_n, 1), "ce": run_ce / max(run_n, 1), "l1": run_l1 / max(run_n, 1)}
             run_loss = run_ce = run_l1 = 0.0
             run_n = 0
             if rank == 0:
                 epoch_end(epoch, stats)
-                save_checkpoint(ckpt_path, model, optimizer, scheduler, step, cfg, {"history": history, "best": best})
+                save_checkpoint(ckpt_path, model, optimizer, scheduler, step, cfg,
+                                {"history": history, "best": best, "wall_s": wall()})
             if world_size > 1:
                 dist.barrier()
     bar.close()
@@ -647,7 +654,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
     if rank == 0:
         save_model(model, model_path, meta={"step": step, "history": history[-1:] if history else []})
     return TrainResult(model, step, history, best, ckpt_path, model_path,
-                       (out / "best_model.pt") if best is not None else None, time.time() - t_start)
+                       (out / "best_model.pt") if best is not None else None, wall(), rank)
 
 
 def launch(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Path | None = None,

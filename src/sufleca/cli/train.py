@@ -32,5 +32,6 @@ def run(args: argparse.Namespace) -> int:
     res = launch(cfg, resume=args.resume, out_dir=args.out, progress=not args.no_progress)
     summary = {"step": res.step, "wall_s": round(res.wall_s, 1), "model": str(res.model_path),
                "best_model": str(res.best_model_path) if res.best_model_path else None, "best_val": res.best_val}
-    print(json.dumps(summary))
+    if res.rank == 0:
+        print(json.dumps(summary))
     return 0
