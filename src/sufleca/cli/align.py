@@ -1,0 +1,111 @@
+"""``sufleca align``: align one CAD to one instance of a user's own RGB-D image."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("align", help="align one CAD to one instance in an RGB-D image",
+                       description="Align a CAD mesh to the instance given by a mask. Writes result.json, "
+                                   "overlay.png and scene.glb into --out. Exit 0 with a result (any status); "
+                                   "exit 2 on invalid input.")
+    p.add_argument("--image", required=True, help="RGB image (PNG/JPEG)")
+    p.add_argument("--depth", required=True, help="depth map: 16-bit PNG (see --depth-scale) or .npy in metres")
+    p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (default 1000: mm)")
+    p.add_argument("--mask", required=True, help="mask PNG: nonzero = object, or an instance map with --instance")
+    p.add_argument("--instance", type=int, default=None, help="instance id to take from the mask image")
+    p.add_argument("--intrinsics", required=True, help="JSON file (fx, fy, cx, cy or K) or 'fx,fy,cx,cy'")
+    p.add_argument("--cad", default=None, help="CAD mesh (.obj .ply .off .stl .glb .gltf)")
+    p.add_argument("--index", default=None, help="retrieval index: retrieve the CAD when --cad is not given")
+    p.add_argument("--category", default=None, help="category gate for retrieval with --index")
+    p.add_argument("--up-axis", default="+y", help="the CAD's up axis (default +y)")
+    p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
+    p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
+    p.add_argument("--pool-cache", default=None, help="render pool cache folder (default: user cache)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--out", default="align_out", help="output folder (default align_out)")
+    p.set_defaults(func=run)
+
+
+def load_config_file(path: str | None):
+    """An AlignerConfig from a YAML or JSON file of overrides (None -> defaults)."""
+    from ..config import AlignerConfig
+
+    if path is None:
+        return AlignerConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"config: file not found: {p}")
+    import yaml
+
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"config: {p} must hold a mapping")
+    return AlignerConfig.from_dict(data)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..io import parse_intrinsics, read_depth, read_image, read_mask
+    from ..render.mesh import load_mesh
+    from .outputs import write_alignment_outputs
+
+    image = read_image(args.image)
+    H, W = image.shape[:2]
+    depth = read_depth(args.depth, args.depth_scale)
+    if depth.shape != (H, W):
+        raise InputError(f"depth: {args.depth} is {depth.shape[1]}x{depth.shape[0]} but the image is {W}x{H}")
+    mask = read_mask(args.mask, args.instance)
+    if mask.shape != (H, W):
+        raise InputError(f"mask: {args.mask} is {mask.shape[1]}x{mask.shape[0]} but the image is {W}x{H}")
+    if not mask.any():
+        what = f"instance {args.instance}" if args.instance is not None else "nonzero pixel"
+        raise InputError(f"mask: {args.mask} has no {what}")
+    camera = parse_intrinsics(args.intrinsics, W, H)
+    if not np.any(depth[mask] > 0):
+        raise InputError(f"depth: {args.depth} has no valid pixel inside the mask")
+    config = load_config_file(args.config)
+
+    from ..models.registry import load_featurizer
+    from ..pipeline import Aligner
+    from ..types import Observation
+
+    model = load_featurizer(args.model, device=args.device)
+    retrieved = None
+    if args.cad is None:
+        if args.index is None:
+            raise InputError("--cad: give a CAD mesh, or --index to retrieve one")
+        from ..retrieval import load_index, retrieve
+
+        hits = retrieve(image, mask, load_index(args.index, model), model, category=args.category, top=5)
+        if not hits:
+            raise InputError(f"--index: no CAD in {args.index} matches (category {args.category!r})")
+        retrieved = [{"cad_id": h.cad_id, "mesh_path": str(h.mesh_path), "score": float(h.score)} for h in hits]
+        cad_path = hits[0].mesh_path
+    else:
+        cad_path = args.cad
+    mesh = load_mesh(cad_path, up_axis=args.up_axis)
+    aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
+    result = aligner.align(Observation(image, depth, mask, camera), mesh)
+    payload = result.to_dict()
+    payload.update({"cad": str(cad_path), "image": str(args.image)})
+    if retrieved is not None:
+        payload["retrieval"] = retrieved
+    out = Path(args.out)
+    write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
+    t = payload["timings_ms"]
+    print(f"status {result.status}  view {result.view}  correspondences {result.n_correspondences}  "
+          f"inliers {result.n_inliers}  fit {payload['fit_score']}  {t['total']:.0f} ms")
+    if result.ok:
+        T = result.T_cam_from_cad
+        print("t (m)", np.round(T.t, 4).tolist(), " s", np.round(T.s, 4).tolist())
+    print(f"wrote {out / 'result.json'}, {out / 'overlay.png'}, {out / 'scene.glb'}")
+    return 0

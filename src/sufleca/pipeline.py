@@ -1,0 +1,225 @@
+"""The Aligner: METHOD §5 steps 1–11 composed, each stage chosen by ``AlignerConfig``.
+
+::
+
+    depth + mask ──lift/clean──> X_cam ──FPS──> targets ──featurise──> descriptors
+    CAD ──render pool (cached)──> 6 views ──render selection──> V* ──match──> correspondences
+    ──scale mode / consensus graph / max clique / gate──> filtered ──9D RANSAC + refit──> T, S_fit
+
+Only this object holds state (the feature model and the pool cache); every stage is a pure
+function of the packages below it. An ablation is a config change: ``matcher.method`` picks NN,
+mutual NN or mutual k-NN, ``filter.enabled`` switches the geometric filter, ``ransac`` holds the
+robust fit's settings, and ``model`` picks the features.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .config import AlignerConfig
+from .errors import InputError
+from .geometry.cleaning import lift_and_clean
+from .geometry.fit_score import fit_score
+from .geometry.sampling import fps
+from .matching.consistency import filter_correspondences
+from .matching.matchers import match
+from .matching.view_selection import select_view
+from .models.base import DenseFeaturizer, sample_feature_map
+from .pool import PoolCache, RenderPool, default_cache_dir
+from .render.mesh import Mesh, load_mesh
+from .robust.ransac import ransac_9d
+from .types import AlignmentResult, Camera, Observation
+
+CadLike = Mesh | str | Path
+
+
+class _Timer:
+    """Accumulates wall-clock milliseconds per stage name."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+        self._start = self._t0
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] = self.ms.get(name, 0.0) + (now - self._t0) * 1e3
+        self._t0 = now
+
+    def total(self) -> dict[str, float]:
+        out = dict(self.ms)
+        out["total"] = (time.perf_counter() - self._start) * 1e3
+        return out
+
+
+class Aligner:
+    """Align CAD models to instances in RGB-D images.
+
+    Args:
+        config: stage settings (paper defaults when ``None``).
+        model: a ``DenseFeaturizer``, a model name or path (see ``models.registry``), or ``None``
+            for the shipped default model.
+        pool_cache: a ``PoolCache``, a folder for one, or ``None`` for the user cache folder
+            (``pool.default_cache_dir()``). Render pools are built on first use of a CAD.
+        device: torch device for the feature model when ``model`` is a name or path.
+    """
+
+    def __init__(self, config: AlignerConfig | None = None, model: DenseFeaturizer | str | None = None,
+                 pool_cache: PoolCache | str | Path | None = None, device: str = "cpu") -> None:
+        self.config = config or AlignerConfig()
+        if model is None or isinstance(model, (str, Path)):
+            from .models.registry import load_featurizer
+
+            model = load_featurizer(None if model is None else str(model), device=device)
+        self.model: DenseFeaturizer = model
+        if isinstance(pool_cache, PoolCache):
+            self.pools = pool_cache
+        else:
+            root = Path(pool_cache) if pool_cache is not None else default_cache_dir()
+            self.pools = PoolCache(root, self.model, self.config.pool)
+        self._meshes: dict[str, Mesh] = {}
+
+    @property
+    def config_hash(self) -> str:
+        """Hash of the config and the model weights: keys exported predictions."""
+        import hashlib
+
+        blob = f"{self.config.config_hash()}:{self.model.weights_hash}".encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    # ------------------------------------------------------------------ public API
+    def align(self, observation: Observation, cad: CadLike) -> AlignmentResult:
+        """Align ``cad`` to the instance ``observation.mask`` of ``observation.image``."""
+        return self.align_many(observation.image, observation.depth, observation.camera,
+                               [observation.mask], [cad], [observation.detection_score])[0]
+
+    def align_many(self, image: np.ndarray, depth: np.ndarray, camera: Camera,
+                   masks: Sequence[np.ndarray], cads: Sequence[CadLike],
+                   detection_scores: Sequence[float] | None = None) -> list[AlignmentResult]:
+        """Align one CAD per instance mask of one image (H,W,3) uint8 with depth (H,W) metres.
+
+        With ``config.pool.crop_margin`` None the whole image is featurised once for all
+        instances; otherwise each instance's square crop is featurised.
+        """
+        if len(masks) != len(cads):
+            raise InputError(f"align_many: {len(masks)} masks but {len(cads)} CADs")
+        scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
+        observations = [Observation(image, depth, m, camera, s) for m, s in zip(masks, scores)]
+        fmap = None
+        fmap_ms = 0.0
+        if self.config.pool.crop_margin is None and observations:
+            t0 = time.perf_counter()
+            import torch
+
+            with torch.no_grad():
+                fmap = self.model.feature_maps(observations[0].image)[0]
+            fmap_ms = (time.perf_counter() - t0) * 1e3 / len(observations)
+        results = []
+        for obs, cad in zip(observations, cads):
+            res = self._align_one(obs, self._mesh(cad), fmap)
+            res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + fmap_ms
+            res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + fmap_ms
+            results.append(res)
+        return results
+
+    def pool_for(self, cad: CadLike) -> RenderPool:
+        """The (cached) render pool of a CAD."""
+        return self.pools.get(self._mesh(cad))
+
+    # ------------------------------------------------------------------ stages
+    def _mesh(self, cad: CadLike) -> Mesh:
+        if isinstance(cad, Mesh):
+            return cad
+        key = str(Path(cad).resolve())
+        if key not in self._meshes:
+            self._meshes[key] = load_mesh(cad)
+        return self._meshes[key]
+
+    def _fail(self, status: str, message: str, timer: _Timer, diag: dict[str, Any],
+              **kw: Any) -> AlignmentResult:
+        return AlignmentResult(status, timings_ms=timer.total(), config_hash=self.config_hash,
+                               message=message, diagnostics=diag, **kw)
+
+    def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
+        cfg = self.config
+        timer = _Timer()
+        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
+
+        # 1. lift masked depth and clean it
+        lifted = lift_and_clean(obs.depth, obs.mask, obs.camera, cfg.lift)
+        diag["n_mask_pixels"] = int(lifted.n_mask_pixels)
+        diag["n_points"] = int(len(lifted.X_cam))
+        if lifted.status is not None:
+            timer.lap("featurize")
+            return self._fail(lifted.status, f"{lifted.n_mask_pixels} mask pixels, {len(lifted.X_cam)} "
+                              "valid points after cleaning", timer, diag)
+        # 3. FPS: the first n_select of the FPS order are themselves an FPS of that size
+        order = fps(lifted.X_cam, cfg.sampling.n_target, seed=cfg.sampling.seed)
+        q_all = lifted.X_cam[order]
+        pix = lifted.pixels[order]
+        # 2. descriptors at the sampled pixels
+        if fmap is not None:
+            import torch
+
+            with torch.no_grad():
+                desc = sample_feature_map(fmap, pix, obs.camera.width, obs.camera.height).cpu().numpy()
+        else:
+            desc = self.model.featurize_points(obs.image, pix, crop_mask=obs.mask,
+                                               crop_margin=cfg.pool.crop_margin)
+        desc = np.ascontiguousarray(desc, dtype=np.float32)
+        timer.lap("featurize")
+
+        # 4. render selection over the pool's views
+        pool = self.pools.get(mesh)
+        n_sel = min(cfg.sampling.n_select, len(desc))
+        views = [pool.view(v) for v in range(pool.n_views)]
+        best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
+        diag["view_scores"] = [float(x) for x in view_scores]
+        timer.lap("render_select")
+
+        # 5. matching against (at most n_source_points FPS points of) the chosen view
+        _, src_xyz, src_desc = views[best]
+        if len(src_xyz) > cfg.n_source_points:
+            keep = fps(src_xyz, cfg.n_source_points, seed=cfg.sampling.seed)
+            src_xyz, src_desc = src_xyz[keep], src_desc[keep]
+        corr = match(desc, src_desc, q_all, src_xyz, cfg.matcher)
+        diag["n_matches"] = len(corr)
+        timer.lap("match")
+        if len(corr) < cfg.matcher.min_matches:
+            return self._fail("too_few_matches", f"{len(corr)} matches < {cfg.matcher.min_matches}",
+                              timer, diag, view=best, n_correspondences=len(corr))
+
+        # 6-9. scale mode, consensus graph, bounded maximum clique, gate
+        corr, info = filter_correspondences(corr, cfg.filter)
+        if cfg.filter.enabled:
+            diag.update({"scale_mode": None if info.scale is None else float(info.scale),
+                         "clique_size": int(info.clique_size), "clique_exact": bool(info.exact),
+                         "clique_expansions": int(info.expansions)})
+        diag["n_filtered"] = len(corr)
+        timer.lap("filter")
+        if len(corr) < cfg.ransac.sample_size:
+            return self._fail("too_few_matches", f"{len(corr)} correspondences after filtering < "
+                              f"{cfg.ransac.sample_size}", timer, diag, view=best, n_correspondences=len(corr))
+
+        # 10. robust 9D fit with refit
+        rr = ransac_9d(corr.q_cam, corr.p_cad, corr.weights, cfg.ransac)
+        diag.update({"ransac_iterations": int(rr.n_iterations), "inlier_threshold": float(rr.threshold)})
+        timer.lap("ransac")
+        if rr.status != "ok" or rr.T is None:
+            return self._fail("ransac_failed", rr.message or "no valid hypothesis", timer, diag, view=best,
+                              n_correspondences=len(corr))
+
+        # 11. fit score over the inliers
+        inl = np.asarray(rr.inliers, dtype=bool)
+        score = fit_score(corr.p_cad[inl], corr.q_cam[inl], rr.T)
+        diag["correspondences"] = corr
+        diag["inliers"] = inl
+        diag["X_cam"] = lifted.X_cam
+        timer.lap("ransac")
+        return AlignmentResult("ok", rr.T, fit_score=float(score), view=int(best), n_correspondences=len(corr),
+                               n_inliers=int(inl.sum()), timings_ms=timer.total(),
+                               config_hash=self.config_hash, diagnostics=diag)

@@ -1,0 +1,102 @@
+"""End-to-end tests of the Aligner on rendered scenes with a known answer.
+
+The CAD is coloured by its own NOC (vertex colour = normalised CAD coordinate), so even the
+training-free RandomProjectionFeaturizer gives geometry-aware descriptors: the test exercises every
+stage (lift, FPS, pool, render selection, matching, filter, RANSAC, fit score) with a known pose,
+independently of the trained model.
+"""
+
+import numpy as np
+import pytest
+
+from sufleca.config import AlignerConfig
+from sufleca.data.procedural import make_object
+from sufleca.eval.errors import pose_errors
+from sufleca.geometry.transforms import compose
+from sufleca.models.random_features import RandomProjectionFeaturizer
+from sufleca.pipeline import Aligner
+from sufleca.render.mesh import Mesh
+from sufleca.render.renderer import Renderer
+from sufleca.render.views import look_at
+from sufleca.types import Camera, Observation, Transform9D
+
+
+def noc_coloured(mesh: Mesh) -> Mesh:
+    noc = (mesh.vertices - mesh.center) / mesh.largest_extent + 0.5
+    return Mesh(mesh.vertices, mesh.faces, vertex_colors=np.clip(noc * 255, 0, 255).astype(np.uint8),
+                up_axis=mesh.up_axis, name=mesh.name + "-noc")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    mesh = noc_coloured(make_object("cabinet", 3).mesh)
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    # the object scaled anisotropically in the world; a camera 2.6 m away looking slightly down
+    S = Transform9D(np.eye(3), np.zeros(3), np.array([1.1, 0.9, 1.2]))
+    centre = S.apply(mesh.center[None])[0]
+    eye = centre + 2.6 * np.array([np.sin(0.6), 0.35, np.cos(0.6)])
+    T = compose(look_at(eye, centre, np.array([0.0, 1.0, 0.0])), S)
+    out = Renderer(640, 480).render(cam, [(mesh, T)], background=(90, 90, 90))
+    return mesh, cam, T, out
+
+
+@pytest.fixture(scope="module")
+def aligner_factory(tmp_path_factory):
+    feat = RandomProjectionFeaturizer()
+    root = tmp_path_factory.mktemp("pools")
+
+    def make(**overrides):
+        return Aligner(AlignerConfig.from_dict(overrides), model=feat, pool_cache=root)
+
+    return make
+
+
+def _obs(scene):
+    mesh, cam, T, out = scene
+    return Observation(out.rgb, out.depth, out.instance == 1, cam)
+
+
+def test_recovers_known_pose(scene, aligner_factory):
+    mesh, cam, T, out = scene
+    assert (out.instance == 1).sum() > 5000
+    res = aligner_factory().align(_obs(scene), mesh)
+    assert res.status == "ok", res.message
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
+    assert np.isfinite(res.fit_score) and res.n_inliers >= 7
+    assert set(res.to_dict()["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac",
+                                                "total"}
+    assert res.diagnostics["matcher"] == "mutual_knn" and "clique_size" in res.diagnostics
+
+
+def test_deterministic(scene, aligner_factory):
+    a = aligner_factory().align(_obs(scene), scene[0])
+    b = aligner_factory().align(_obs(scene), scene[0])
+    np.testing.assert_array_equal(a.T_cam_from_cad.matrix(), b.T_cam_from_cad.matrix())
+    assert a.fit_score == b.fit_score
+
+
+@pytest.mark.parametrize("method", ["nn", "mutual_nn"])
+def test_config_switches_matcher_and_filter(scene, aligner_factory, method):
+    res = aligner_factory(matcher={"method": method}, filter={"enabled": False}).align(_obs(scene), scene[0])
+    assert res.diagnostics["matcher"] == method
+    assert res.diagnostics["filter"] is False and "clique_size" not in res.diagnostics
+    assert res.config_hash != aligner_factory().config_hash
+
+
+def test_insufficient_observation_is_a_status(scene, aligner_factory):
+    mesh, cam, T, out = scene
+    mask = np.zeros_like(out.instance, dtype=bool)
+    ys, xs = np.nonzero(out.instance == 1)
+    mask[ys[:100], xs[:100]] = True
+    res = aligner_factory().align(Observation(out.rgb, out.depth, mask, cam), mesh)
+    assert res.status == "insufficient_observation" and res.T_cam_from_cad is None
+    zero = aligner_factory().align(Observation(out.rgb, np.zeros_like(out.depth), out.instance == 1, cam), mesh)
+    assert zero.status == "insufficient_observation"
+
+
+def test_align_many_image_mode(scene, aligner_factory):
+    mesh, cam, T, out = scene
+    al = aligner_factory(pool={"crop_margin": None})
+    res = al.align_many(out.rgb, out.depth, cam, [out.instance == 1, out.instance == 1], [mesh, mesh])
+    assert len(res) == 2 and all(r.status in ("ok", "too_few_matches", "ransac_failed") for r in res)
