@@ -38,7 +38,9 @@ def test_gt_masks_depth_and_nocs_are_reproduced_by_rendering_each_cad_alone(clea
     for frame in clean_dataset:
         assert frame.camera.width == 640 and frame.camera.height == 480
         assert abs(frame.camera.fx - 577.87) < 1e-6 and frame.camera.cx == 319.5
-        np.testing.assert_array_equal(frame.masks, frame.instance_gt)  # no degradation
+        # no degradation: the input masks are the GT instance map (of the annotated instances)
+        annotated = np.isin(frame.instance_gt, [o.instance_id for o in frame.objects])
+        np.testing.assert_array_equal(frame.masks, np.where(annotated, frame.instance_gt, 0))
         np.testing.assert_array_equal(frame.depth, frame.depth_gt)
         for obj in frame.objects:
             mesh = clean_dataset.load_mesh(obj.gt_mesh_file)

@@ -244,14 +244,14 @@ def decode_noc(data: np.ndarray) -> np.ndarray:
 def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     """A deflate-compressed ``.npz`` with fixed entry timestamps (same arrays -> same bytes)."""
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=6) as zf:
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         for name in sorted(arrays):
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             arr_buf = io.BytesIO()
             np.lib.format.write_array(arr_buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            zf.writestr(info, arr_buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=6)
+            zf.writestr(info, arr_buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
     return buf.getvalue()
 
 
@@ -271,7 +271,7 @@ def write_frame(root: str | os.PathLike, frame: Frame) -> Path:
     folder = Path(root) / "frames" / frame.frame_id
     folder.mkdir(parents=True, exist_ok=True)
     png = io.BytesIO()
-    Image.fromarray(frame.rgb, "RGB").save(png, format="PNG", compress_level=6)
+    Image.fromarray(frame.rgb, "RGB").save(png, format="PNG", compress_level=1)
     _atomic_write(folder / "rgb.png", png.getvalue())
     arrays = {
         "depth_gt_mm_dx": encode_depth(frame.depth_gt),

@@ -149,8 +149,8 @@ def _catmull_rom_weights(n_out: int, n_ctrl: int) -> np.ndarray:
                   (-3 * t ** 3 + 4 * t ** 2 + t) / 2, (t ** 3 - t ** 2) / 2], axis=1)
     M = np.zeros((n_out, n_ctrl))
     rows = np.arange(n_out)
-    for k in range(4):
-        np.add.at(M, (rows, np.clip(i - 1 + k, 0, n_ctrl - 1)), w[:, k])
+    for k in range(4):  # one column per row in each pass, so += accumulates the clamped ends
+        M[rows, np.clip(i - 1 + k, 0, n_ctrl - 1)] += w[:, k]
     return M
 
 
@@ -160,7 +160,9 @@ def smooth_field(shape: tuple[int, int], cells: tuple[int, int], rng: np.random.
     H, W = shape
     cols, rows = cells
     grid = rng.uniform(-1, 1, (rows + 1, cols + 1))
-    field = _catmull_rom_weights(H, rows + 1) @ grid @ _catmull_rom_weights(W, cols + 1).T
+    # (H, rows+1) x (rows+1, W) as a sum of outer products: no BLAS threads for a tiny inner dimension
+    col_part = grid @ _catmull_rom_weights(W, cols + 1).T  # (rows+1, W)
+    field = np.einsum("ik,kj->ij", _catmull_rom_weights(H, rows + 1), col_part, optimize=False)
     peak = np.abs(field).max()
     return field / peak if peak > 0 else field
 
@@ -202,23 +204,32 @@ def degrade_depth(depth: np.ndarray, cfg: MonoDepthConfig, seed: int | np.random
     H, W = d.shape
     rng = _rng(seed, 0xD3)
     out = d.copy()
-    # flying pixels (from the clean geometry)
+    # flying pixels (from the clean geometry), decided for the pixels near discontinuities only
     if cfg.flying_probability > 0:
         edge = depth_edges(d, cfg.edge_threshold)
         if cfg.flying_width > 1:
             edge = ndimage.binary_dilation(edge, iterations=cfg.flying_width - 1) & valid
-        fly = edge & (rng.uniform(size=(H, W)) < cfg.flying_probability)
-        big = np.where(valid, d, np.inf)
-        near = ndimage.minimum_filter(big, size=3)
-        near = np.where(np.isfinite(near), near, d)  # no valid neighbour: nothing to mix
-        far = ndimage.maximum_filter(d, size=3)
-        w = rng.uniform(size=(H, W))
-        out = np.where(fly, near + w * (far - near), out)
+        ey, ex = np.nonzero(edge)
+        fly = rng.uniform(size=ey.size) < cfg.flying_probability
+        ey, ex = ey[fly], ex[fly]
+        if ey.size:
+            # clean depths of the 3x3 neighbourhoods: the near side (valid minimum) and the far side
+            dy, dx = np.mgrid[-1:2, -1:2]
+            ny = np.clip(ey[:, None] + dy.ravel(), 0, H - 1)
+            nx = np.clip(ex[:, None] + dx.ravel(), 0, W - 1)
+            nb = d[ny, nx]
+            near = np.where(nb > 0, nb, np.inf).min(1)
+            far = nb.max(1)
+            w = rng.uniform(size=ey.size)
+            out[ey, ex] = near + w * (far - near)
     lo, hi = cfg.scale_range
     scale = math.exp(rng.uniform(math.log(lo), math.log(hi)))
-    warp = 1.0 + cfg.warp_amplitude * smooth_field((H, W), cfg.warp_cells, rng)
-    noise = 1.0 + cfg.noise_std * rng.standard_normal((H, W))
-    out = out * scale * warp * np.maximum(noise, 0.05)
+    gain = (scale * (1.0 + cfg.warp_amplitude * smooth_field((H, W), cfg.warp_cells, rng))).astype(np.float32)
+    noise = rng.standard_normal((H, W), dtype=np.float32)
+    noise *= np.float32(cfg.noise_std)
+    noise += np.float32(1.0)
+    np.maximum(noise, np.float32(0.05), out=noise)
+    out = out.astype(np.float32) * gain * noise
     # holes
     n_holes = int(rng.poisson(cfg.hole_rate))
     if n_holes:
@@ -234,7 +245,7 @@ def degrade_depth(depth: np.ndarray, cfg: MonoDepthConfig, seed: int | np.random
             inside = ((dx * c + dy * s) / ax) ** 2 + ((-dx * s + dy * c) / ay) ** 2 <= 1
             out[y0:y1, x0:x1][inside] = 0.0
     out[~valid] = 0.0
-    return out.astype(np.float32)
+    return out
 
 
 def _disc(radius: int) -> np.ndarray:
@@ -285,7 +296,8 @@ def degrade_masks(instance: np.ndarray, depth: np.ndarray, cfg: MaskConfig,
         raise InputError(f"instance map: expected (H,W), got {inst.shape}")
     d = np.asarray(depth, dtype=np.float64)
     rng = _rng(seed, 0x3A5)
-    ids = [int(i) for i in np.unique(inst) if i != 0]
+    ids = [int(i) for i in np.flatnonzero(np.bincount(inst.ravel())) if i != 0] if inst.size and inst.min() >= 0 \
+        else [int(i) for i in np.unique(inst) if i != 0]
     degraded: dict[int, tuple[int, int, np.ndarray]] = {}
     order: list[tuple[float, int]] = []
     H, W = inst.shape

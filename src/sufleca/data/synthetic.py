@@ -306,9 +306,9 @@ def make_room(rng: np.random.Generator, size_x: float, size_z: float, height: fl
     hx, hz = size_x / 2, size_z / 2
     y0, y1 = floor, floor + height
     tile = float(rng.uniform(0.6, 1.5))
-    floor_tex = _surface_texture("floor", rng)
-    wall_tex = _surface_texture("wall", rng)
-    ceil_tex = _surface_texture("ceiling", rng)
+    floor_tex = _surface_texture("floor", rng, 256)  # the floor fills most of a view: more texels
+    wall_tex = _surface_texture("wall", rng, 128)
+    ceil_tex = _surface_texture("ceiling", rng, 64)
     meshes = [_quad(np.array([[-hx, y0, -hz], [hx, y0, -hz], [hx, y0, hz], [-hx, y0, hz]]),
                     np.array([[0, 0], [size_x, 0], [size_x, size_z], [0, size_z]]) / tile, floor_tex, "floor"),
               _quad(np.array([[-hx, y1, -hz], [hx, y1, -hz], [hx, y1, hz], [-hx, y1, hz]]),
