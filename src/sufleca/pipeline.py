@@ -146,8 +146,12 @@ class Aligner:
 
     def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
         cfg = self.config
+        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
+        t_pool = time.perf_counter()
+        pool = self.pools.get(mesh)
+        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled,
+                                "pool_ms": (time.perf_counter() - t_pool) * 1e3}
         timer = _Timer()
-        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
 
         # 1. lift masked depth and clean it
         lifted = lift_and_clean(obs.depth, obs.mask, obs.camera, cfg.lift)
@@ -174,7 +178,6 @@ class Aligner:
         timer.lap("featurize")
 
         # 4. render selection over the pool's views
-        pool = self.pools.get(mesh)
         n_sel = min(cfg.sampling.n_select, len(desc))
         views = [pool.view(v) for v in range(pool.n_views)]
         best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
