@@ -88,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
         hits = retrieve(image, mask, load_index(args.index, model), model, category=args.category, top=5)
         if not hits:
             raise InputError(f"--index: no CAD in {args.index} matches (category {args.category!r})")
-        retrieved = [{"cad_id": h.cad_id, "mesh_path": str(h.mesh_path), "score": float(h.score)} for h in hits]
+        if hits[0].mesh_path is None:
+            raise InputError(f"--index: {args.index} holds no mesh file for its best CAD {hits[0].cad_id!r}")
+        retrieved = [{"cad_id": h.cad_id, "mesh_path": h.mesh_path, "score": float(h.score)} for h in hits]
         cad_path = hits[0].mesh_path
     else:
         cad_path = args.cad
