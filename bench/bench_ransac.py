@@ -198,13 +198,14 @@ def main() -> None:
     for c in cases:
         o, m, o3, ps_ = c["ours"], c["ours_msac"], c["open3d"], c["pysuperansac"]
         orig = ps_["ours_on_same_rigid_problems"] if ps_ else None
-        print(f"{c['name']:<10} | {o['median_ms']:8.2f} {o['median_iterations']:7.0f} {o['success_rate']:5.2f} | "
-              f"{m['median_ms']:8.2f} {m['success_rate']:5.2f} | "
+        print(f"{c['name']:<10} | {o['median_ms']:8.2f} {o['median_iterations']:7.0f} "
+              f"{o['success_rate']:5.2f} | {m['median_ms']:8.2f} {m['success_rate']:5.2f} | "
               f"{fmt(o3, 'median_ms', '{:8.2f}'):>8} {fmt(o3, 'success_rate', '{:5.2f}'):>5} "
               f"{fmt(o3, 'ratio_median_ms_ours_over_peer', '{:6.2f}'):>6} | "
               f"{fmt(orig, 'median_ms', '{:8.2f}'):>8} {fmt(orig, 'success_rate', '{:5.2f}'):>5} | "
               f"{fmt(ps_, 'median_ms', '{:8.2f}'):>8} {fmt(ps_, 'median_iterations', '{:7.0f}'):>7} "
-              f"{fmt(ps_, 'success_rate', '{:5.2f}'):>5} {fmt(ps_, 'ratio_median_ms_ours_over_peer', '{:6.2f}'):>6}")
+              f"{fmt(ps_, 'success_rate', '{:5.2f}'):>5} "
+              f"{fmt(ps_, 'ratio_median_ms_ours_over_peer', '{:6.2f}'):>6}")
     print("ratio = median ms ours / median ms peer (ours on the same problems: the iso case for open3d, "
           "the rigid variant for pysuperansac)")
 

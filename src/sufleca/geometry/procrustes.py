@@ -435,7 +435,7 @@ def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
 
     p: (N,3) source points, CAD frame; q: (N,3) target points, camera frame; w: (N,) weights >= 0
     (None: all 1). On the weighted-centred points ``p̃, q̃``: ``A = (Σ w q̃ p̃ᵀ)(Σ w p̃ p̃ᵀ)⁻¹``;
-    R = the rotation of A's polar decomposition (SVD, reflection fixed);
+    R = the rotation of A's polar decomposition (the closest rotation, reflection fixed);
     ``s_k = Σ w (Rᵀ q̃)_k p̃_k / Σ w p̃_k²``; ``t = q̄ − R diag(s) p̄``. Exact on noise-free data.
 
     Returns None for degenerate input: fewer than 4 points with positive weight, NaN/inf, negative

@@ -13,8 +13,8 @@ Algorithm (``ransac_9d``)
   samples until the pool holds all matches; ties keep the input order); ``"uniform"`` draws from
   all matches. Without weights sampling is uniform. Samples are drawn without replacement by Floyd's
   algorithm from a ``numpy.random.default_rng(seed)`` stream, so results are deterministic.
-- Hypotheses: the linear solver ``fit_anisotropic_samples`` (METHOD §5.10) on ``batch_size`` samples at
-  once; a hypothesis is rejected when a sample is collinear/coplanar (singular-value ratio of the
+- Hypotheses: the linear solver ``fit_anisotropic_samples`` (METHOD §5.10) on ``batch_size``
+  samples at once; a hypothesis is rejected when a sample is collinear/coplanar (singular-value ratio of the
   centred source or target sample below ``degeneracy_tol``), a scale lies outside
   ``[min_scale, max_scale]`` or ``max(s)/min(s) >= max_aspect``.
 - Scoring on all matches (numba kernel), residual ``r_i = ‖q_i − R S p_i − t‖``:
@@ -31,9 +31,11 @@ Algorithm (``ransac_9d``)
   never more than ``max_iterations``.
 - Refit (``refit=True``): ``refit_anisotropic`` on the inliers of the best hypothesis, weighted by the
   match weights when ``use_weights`` (and by ``w(r)`` with ``"magsac"``), started from it; then
-  re-collect the inliers and refit again, until the inlier set is unchanged or ``max_refit_rounds``.
-  A refit whose scales leave the allowed range is discarded (the previous model is kept). When the
-  inliers' match weights are not usable (fewer than 4 positive) the refit weighs them uniformly.
+  re-collect the inliers and refit again, until the inlier set is unchanged (with ``"magsac"`` also
+  the model: max change of the 4x4 below 1e-6 τ, as the weights change with it) or
+  ``max_refit_rounds``. A refit whose scales leave the allowed range, or that leaves fewer than
+  ``sample_size`` inliers, is discarded (the previous model is kept). When the inliers' match weights
+  are not usable (fewer than 4 positive) the refit weighs them uniformly.
 """
 
 from __future__ import annotations
@@ -301,7 +303,10 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
     prosac = cfg.sampling == "prosac" and w is not None
     order = np.argsort(-w, kind="stable") if prosac else np.arange(N)
     order = order.astype(np.int64)
-    tprime = _prosac_tprime(N, m, min(PROSAC_T_N, cfg.max_iterations)) if prosac else np.zeros(N + 1, np.int64)
+    if prosac:
+        tprime = _prosac_tprime(N, m, min(PROSAC_T_N, cfg.max_iterations))
+    else:
+        tprime = np.zeros(N + 1, dtype=np.int64)
     rng = np.random.default_rng(cfg.seed)
 
     B = cfg.batch_size
@@ -336,8 +341,9 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
                 needed = math.ceil(log_fail / math.log1p(-pm))
 
     if best is None:
-        return _failed(N, n_it, thr, f"all {n_it} hypotheses rejected (degenerate samples or scales "
-                                     f"outside [{cfg.min_scale}, {cfg.max_scale}] / aspect >= {cfg.max_aspect})")
+        return _failed(N, n_it, thr, f"all {n_it} hypotheses rejected (degenerate samples, or scales "
+                                     f"outside [{cfg.min_scale}, {cfg.max_scale}] or aspect >= "
+                                     f"{cfg.max_aspect})")
     if best_ninl < m:
         return _failed(N, n_it, thr, f"best hypothesis has {best_ninl} inliers, fewer than {m}")
 
@@ -358,17 +364,16 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
             T_new = refit_anisotropic(p[inl], q[inl], wf, init=T)
             if not _within_bounds(T_new, cfg):
                 break
+            d2_new = _residuals2(T_new, p, q)
+            inl_new = d2_new < thr2
+            if np.count_nonzero(inl_new) < m:
+                break
             moved = float(np.abs(T_new.matrix() - T.matrix()).max())
-            T = T_new
-            d2 = _residuals2(T, p, q)
-            inl_new = d2 < thr2
             stable = np.array_equal(inl_new, inl) and (not magsac or moved < 1e-6 * thr)
-            inl = inl_new
-            if stable or inl.sum() < m:
+            T, d2, inl = T_new, d2_new, inl_new
+            if stable:
                 break
     n_inl = int(inl.sum())
-    if n_inl < m:
-        return _failed(N, n_it, thr, f"refit left {n_inl} inliers, fewer than {m}")
     msg = (f"{n_inl} inliers of {N} (threshold {thr:.4f} m) after {n_it} hypotheses"
            + (f" and {rounds} refit round(s)" if cfg.refit else ""))
     return RansacResult(T, inl, n_it, thr, _gain(d2, thr, magsac), OK, msg)
