@@ -61,8 +61,8 @@ class IndexConfig(ConfigBase):
     max_patches: int = 256  # dense patch descriptors kept per template (FPS over grid positions)
     ann: str = "auto"  # "auto": exact up to exact_max vectors per partition, HNSW above
     exact_max: int = 200_000
-    hnsw_m: int = 32
-    hnsw_ef_construction: int = 200
+    hnsw_m: int = 16  # HNSW links per node (faiss IndexHNSWFlat, inner product)
+    hnsw_ef_construction: int = 100
     batch_size: int = 16  # template crops per featuriser call
 
     def __post_init__(self) -> None:

@@ -41,7 +41,7 @@ class SearchConfig(ConfigBase):
     symmetric: bool = True  # rerank score: mean of both directions (True) or query -> template only
     max_query_patches: int = 512  # query patch descriptors used in the rerank (FPS over positions)
     exact: bool = False  # brute-force coarse search instead of the ANN index
-    ef_search: int = 256  # HNSW candidate list size (>= coarse_k is enforced)
+    ef_search: int = 512  # HNSW candidate list size (>= coarse_k is enforced)
     grayscale_query: bool = False  # convert the query crop to grey (templates are grey)
     max_widen: int = 4  # at most this many doublings of the coarse k to reach ``top`` distinct CADs
     block_columns: int = 32768  # template patches per similarity block (bounded memory)
@@ -61,13 +61,13 @@ class RetrievalHit:
     rerank is off), ``best_view`` that view's index (``templates.template_directions`` order),
     ``coarse_score`` the pooled inner product of its best coarse hypothesis, ``rank`` 1-based."""
 
-    rank: int
     cad_id: str
     mesh_path: str | None
     score: float
     best_view: int
     category: str | None
     coarse_score: float
+    rank: int
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -109,32 +109,31 @@ def patch_similarity(query: np.ndarray, templates: Sequence[np.ndarray], symmetr
 
     query: (n_q,D) unit rows; templates: H arrays (n_t,D) (float16 or float32), each n_t >= 1.
     Returns (H,) float32: ``mean_i max_j q_i.p_j`` per template, averaged with
-    ``mean_j max_i q_i.p_j`` when ``symmetric``. Computed in blocks of about ``block_columns``
-    template patches.
+    ``mean_j max_i q_i.p_j`` when ``symmetric``. Templates are zero-padded to a common length and
+    processed in groups of about ``block_columns`` padded patches (bounded memory).
     """
     Q = torch.from_numpy(np.ascontiguousarray(query, dtype=np.float32))
     counts = np.array([t.shape[0] for t in templates], dtype=np.int64)
     if np.any(counts < 1):
         raise InputError("patch_similarity: every template needs at least one patch")
-    out = np.zeros(len(templates), dtype=np.float32)
-    h0 = 0
-    while h0 < len(templates):
-        h1 = h0 + 1
-        while h1 < len(templates) and counts[h0:h1 + 1].sum() <= block_columns:
-            h1 += 1
-        P = torch.from_numpy(np.concatenate([np.asarray(t, dtype=np.float32) for t in templates[h0:h1]]))
-        sims = Q @ P.T  # (n_q, sum n_t)
-        seg = torch.from_numpy(np.repeat(np.arange(h1 - h0), counts[h0:h1]))
-        # query -> template: max over each template's columns, then mean over query rows
-        best_q = torch.full((Q.shape[0], h1 - h0), -torch.inf)
-        best_q = best_q.scatter_reduce(1, seg[None].expand(Q.shape[0], -1), sims, reduce="amax")
-        s_qt = best_q.mean(0)
+    H = len(templates)
+    L = int(counts.max()) if H else 0
+    group = max(1, int(block_columns) // max(L, 1))
+    out = np.zeros(H, dtype=np.float32)
+    for h0 in range(0, H, group):
+        h1 = min(H, h0 + group)
+        P = np.zeros((h1 - h0, L, Q.shape[1]), dtype=np.float32)
+        for j, t in enumerate(templates[h0:h1]):
+            P[j, :t.shape[0]] = t
+        n = torch.from_numpy(counts[h0:h1])
+        valid = torch.arange(L)[None, :] < n[:, None]  # (h, L)
+        sims = torch.matmul(torch.from_numpy(P), Q.T)  # (h, L, n_q)
+        sims.masked_fill_(~valid[:, :, None], -torch.inf)
+        s = sims.amax(1).mean(1)  # query -> template: best template patch per query patch
         if symmetric:
-            best_t = sims.max(0).values  # (sum n_t,) best query patch of each template patch
-            s_tq = torch.zeros(h1 - h0).index_add_(0, seg, best_t) / torch.from_numpy(counts[h0:h1]).float()
-            s_qt = (s_qt + s_tq) / 2
-        out[h0:h1] = s_qt.numpy()
-        h0 = h1
+            best_t = sims.amax(2).masked_fill_(~valid, 0.0)  # best query patch per template patch
+            s = (s + best_t.sum(1) / n.float()) / 2
+        out[h0:h1] = s.numpy()
     return out
 
 

@@ -1,0 +1,268 @@
+"""Zero-shot CAD retrieval benchmark (METHOD §7): accuracy and speed on procedural furniture.
+
+Library: every procedural CAD that appears in the query scenes plus distractors of the same split
+(shape seeds of the held-out "test" range), at least ``--per-category`` per category over the nine
+Scan2CAD categories. Queries: objects in synthetic test-split frames (``data.synthetic.make_scene``
++ ``render_frame`` with the "full" degradation preset: imperfect masks, eroded/dilated/occluded),
+textured or coloured, anisotropically scaled, seen from ScanNet-like cameras; an object is a query
+when its degraded mask keeps at least 500 pixels. Truth: the CAD with the object's shape seed.
+
+Reported: top-1/5/10 over the whole library (no gate) and with the category gate (the paper's
+setup), median ms per query (featurise + search), the coarse search time through the index against
+numpy brute force over the same templates (same run), index build seconds per CAD. A scale section
+measures the coarse search alone on ``--scale-templates`` synthetic templates (the library's pooled
+descriptors plus noise: one category partition of a 50,000-CAD x 48-view library holds about
+267,000) in an HNSW partition against brute force: build time, query time, recall@100.
+
+Run: ``.venv/bin/python bench/bench_retrieval.py`` (writes bench/results/retrieval.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sufleca.data.dataset import CATEGORIES
+from sufleca.data.degrade import DegradeConfig
+from sufleca.data.procedural import make_object
+from sufleca.data.synthetic import SPLITS, SceneConfig, make_scene, render_frame
+from sufleca.errors import SuflecaError
+from sufleca.models.registry import load_featurizer
+from sufleca.render.renderer import Renderer
+from sufleca.retrieval import (
+    CadSource,
+    IndexConfig,
+    RetrievalIndex,
+    SearchConfig,
+    TemplateConfig,
+    build_index,
+    describe_query,
+    gem_pool,
+    search,
+)
+from sufleca.retrieval.ann import AnnIndex, brute_force
+
+MIN_MASK_PIXELS = 500
+
+
+def pick_featurizer(spec: str | None):
+    """The requested featuriser; for "default", the shipped trained model, else the random double."""
+    try:
+        return load_featurizer(spec), spec or "default", None
+    except (SuflecaError, FileNotFoundError) as exc:
+        if spec not in (None, "default"):
+            raise
+        note = f"trained default model unavailable ({str(exc).splitlines()[0]}); used the random double"
+        return load_featurizer("random"), "random", note
+
+
+def make_queries(n_scenes: int, seed: int):
+    """Frames of test-split scenes -> list of (image, mask, category, cad_id, visible_fraction)."""
+    cfg = SceneConfig(seed_range=SPLITS["test"], n_views=1)
+    renderer = Renderer(*cfg.image_size)
+    vis = Renderer(cfg.image_size[0] // cfg.visibility_downscale, cfg.image_size[1] // cfg.visibility_downscale)
+    degrade = DegradeConfig.preset("full")
+    queries, shapes = [], {}
+    for s in range(n_scenes):
+        try:
+            scene = make_scene([seed, s], cfg, scene_id=f"bench{s:04d}")
+        except SuflecaError:  # no valid camera for this seed
+            continue
+        frame = render_frame(scene, renderer, 0, degrade=degrade, seed=[seed, s, 1], visibility_renderer=vis)
+        by_id = {o.instance_id: o for o in scene.objects}
+        for ann in frame.objects:
+            o = by_id[ann.instance_id]
+            cad_id = f"{o.category}/{int(o.params['seed'])}"
+            shapes[cad_id] = (o.category, int(o.params["seed"]))
+            mask = frame.masks == ann.instance_id
+            if mask.sum() >= MIN_MASK_PIXELS:
+                queries.append((frame.rgb, mask, o.category, cad_id, ann.visible_fraction))
+    return queries, shapes
+
+
+def library_sources(shapes: dict[str, tuple[str, int]], per_category: int, seed: int) -> list[CadSource]:
+    rng = np.random.default_rng([seed, 7])
+    lo, hi = SPLITS["test"]
+    chosen = dict(shapes)
+    for cat in CATEGORIES:
+        have = sum(1 for c, _ in chosen.values() if c == cat)
+        while have < per_category:
+            sd = int(rng.integers(lo, hi))
+            key = f"{cat}/{sd}"
+            if key not in chosen:
+                chosen[key] = (cat, sd)
+                have += 1
+    return [CadSource(cad_id=k, mesh=make_object(c, sd).mesh, category=c) for k, (c, sd) in sorted(chosen.items())]
+
+
+def rank_of(hits, cad_id: str) -> int:
+    ids = [h.cad_id for h in hits]
+    return ids.index(cad_id) + 1 if cad_id in ids else 10**6
+
+
+def accuracy(ranks: list[int]) -> dict[str, float]:
+    r = np.asarray(ranks)
+    return {f"top{k}": round(float((r <= k).mean()), 4) for k in (1, 5, 10)}
+
+
+def repooled(index: RetrievalIndex, p: float) -> RetrievalIndex:
+    """The same index with every template re-pooled from its stored patches with exponent ``p``
+    (an approximation: the stored patches are the FPS subset of the masked ones)."""
+    pooled = np.stack([gem_pool(index.template_patches(t).astype(np.float32), p) for t in range(index.n_templates)])
+    icfg = index.index_config.replace(pool_p=float(p))
+    meta = {**index.meta, "index_config": icfg.to_dict()}
+    return RetrievalIndex(meta=meta, cads=index.cads, pooled=pooled, template_cad=index.template_cad,
+                          template_view=index.template_view, patch_start=index.patch_start,
+                          patch_count=index.patch_count, patches=index.patches)
+
+
+def scale_section(pooled: np.ndarray, queries: np.ndarray, n: int, icfg: IndexConfig, seed: int,
+                  ef_search: int, k: int) -> dict:
+    """HNSW vs brute force on ``n`` synthetic templates around the library's pooled descriptors."""
+    rng = np.random.default_rng([seed, 11])
+    base = pooled[rng.integers(len(pooled), size=n)]
+    x = base + 0.35 * rng.normal(size=base.shape).astype(np.float32) / np.sqrt(base.shape[1])
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    t0 = time.perf_counter()
+    ann = AnnIndex.build(x, kind="hnsw", hnsw_m=icfg.hnsw_m, ef_construction=icfg.hnsw_ef_construction)
+    build_s = time.perf_counter() - t0
+    t_ann, t_bf, recall = [], [], []
+    for q in queries:
+        t0 = time.perf_counter()
+        _, ids = ann.search(q[None], k, ef_search=ef_search)
+        t_ann.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _, ref = brute_force(x, q[None], k)
+        t_bf.append(time.perf_counter() - t0)
+        recall.append(len(set(ids[0].tolist()) & set(ref[0].tolist())) / k)
+    return {"n_templates": n, "dim": int(x.shape[1]), "hnsw_m": icfg.hnsw_m,
+            "ef_construction": icfg.hnsw_ef_construction, "ef_search": ef_search, "k": k,
+            "build_s": round(build_s, 2), "hnsw_query_ms": round(1e3 * float(np.median(t_ann)), 3),
+            "brute_force_query_ms": round(1e3 * float(np.median(t_bf)), 3),
+            "speedup": round(float(np.median(t_bf) / np.median(t_ann)), 1),
+            f"recall_at_{k}": round(float(np.mean(recall)), 4), "n_queries": len(queries)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="default", help="featuriser (default: the shipped model, else random)")
+    ap.add_argument("--scenes", type=int, default=48, help="query scenes (one frame each)")
+    ap.add_argument("--per-category", type=int, default=24, help="minimum CADs per category in the library")
+    ap.add_argument("--scale-templates", type=int, default=240_000, help="0 skips the scale section")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "retrieval.json"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+    feat, feat_name, note = pick_featurizer(args.model)
+    print(f"featuriser: {feat_name} ({type(feat).__name__}, {feat.weights_hash[:12]}, input {feat.input_size}, "
+          f"dim {feat.dim})" + (f"\nnote: {note}" if note else ""))
+    t0 = time.perf_counter()
+    queries, shapes = make_queries(args.scenes, args.seed)
+    t_scenes = time.perf_counter() - t0
+    sources = library_sources(shapes, args.per_category, args.seed)
+    print(f"{len(queries)} queries from {args.scenes} frames ({t_scenes:.0f} s); library {len(sources)} CADs")
+
+    tcfg, icfg, scfg = TemplateConfig(), IndexConfig(), SearchConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        index = build_index(sources, feat, tcfg, icfg, out=Path(tmp) / "bench.idx")
+        build_s = time.perf_counter() - t0
+        index.patches = np.array(index.patches)  # into memory before the folder goes
+
+    alt_p = 1.0 if icfg.pool_p != 1.0 else 3.0
+    index_alt, index_same = repooled(index, alt_p), repooled(index, icfg.pool_p)
+    rows = {"index": [], "brute_force": [], "gated": [], "coarse_only": [], "one_way": [], "same_pool": [],
+            "alt_pool": []}
+    t_query, t_coarse, t_coarse_bf, t_rerank, q_pooled = [], [], [], [], []
+    bf_cfg = SearchConfig(exact=True)
+    coarse_cfg = SearchConfig(rerank=False)
+    one_way_cfg = SearchConfig(symmetric=False)
+    agree = 0
+    for img, mask, cat, cad_id, _ in queries:
+        tm: dict[str, float] = {}
+        t0 = time.perf_counter()
+        q = describe_query(img, mask, index, feat, scfg)
+        hits = search(q, index, None, 10, scfg, timings=tm)
+        t_query.append(time.perf_counter() - t0)
+        t_coarse.append(tm["coarse_ms"])
+        t_rerank.append(tm["rerank_ms"])
+        q_pooled.append(q.pooled)
+        tb: dict[str, float] = {}
+        hits_bf = search(q, index, None, 10, bf_cfg, timings=tb)
+        t_coarse_bf.append(tb["coarse_ms"])
+        agree += [h.cad_id for h in hits] == [h.cad_id for h in hits_bf]
+        rows["index"].append(rank_of(hits, cad_id))
+        rows["brute_force"].append(rank_of(hits_bf, cad_id))
+        rows["gated"].append(rank_of(search(q, index, cat, 10, scfg), cad_id))
+        rows["coarse_only"].append(rank_of(search(q, index, None, 10, coarse_cfg), cad_id))
+        rows["one_way"].append(rank_of(search(q, index, None, 10, one_way_cfg), cad_id))
+        rows["same_pool"].append(rank_of(search(q, index_same, None, 10, scfg), cad_id))
+        q_alt = describe_query(img, mask, index_alt, feat, scfg)
+        rows["alt_pool"].append(rank_of(search(q_alt, index_alt, None, 10, scfg), cad_id))
+
+    acc = {k: accuracy(v) for k, v in rows.items()}
+    result = {
+        **acc["index"],
+        "query_ms": round(float(np.median(t_query)) * 1e3, 2),
+        "build_s_per_cad": round(build_s / index.n_cads, 3),
+        "n_cads": index.n_cads,
+        "n_templates": index.n_templates,
+        "n_queries": len(queries),
+        "featurizer": feat_name, "featurizer_class": type(feat).__name__, "weights_hash": feat.weights_hash,
+        "featurizer_note": note,
+        "gated": acc["gated"], "coarse_only": acc["coarse_only"], "brute_force": acc["brute_force"],
+        "rerank_query_to_template_only": acc["one_way"],
+        f"pool_p_{icfg.pool_p:g}_from_stored_patches": acc["same_pool"],
+        f"pool_p_{alt_p:g}_from_stored_patches": acc["alt_pool"],
+        "brute_force_same_top10": round(agree / len(queries), 4),
+        "coarse_ms": round(float(np.median(t_coarse)), 3),
+        "coarse_brute_force_ms": round(float(np.median(t_coarse_bf)), 3),
+        "coarse_speed_ratio": round(float(np.median(t_coarse_bf) / np.median(t_coarse)), 2),
+        "rerank_ms": round(float(np.median(t_rerank)), 2),
+        "ann_kind": sorted({index.ann_kind(c) for c in index.categories}),
+        "build_s": round(build_s, 1),
+        "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(), "search_config": scfg.to_dict(),
+        "machine": f"{platform.machine()} {os.cpu_count()} cores (shared), torch {torch.__version__}",
+    }
+    if args.scale_templates > 0:
+        print(f"scale: HNSW over {args.scale_templates} synthetic templates ...", flush=True)
+        result["scale"] = scale_section(index.pooled, np.stack(q_pooled), args.scale_templates, icfg, args.seed,
+                                        scfg.ef_search, scfg.coarse_k)
+
+    print()
+    print(f"{'':<22}{'top1':>7}{'top5':>7}{'top10':>7}")
+    labels = {"index": "all CADs (ANN)", "brute_force": "all CADs (brute)", "gated": "category gate",
+              "coarse_only": "coarse only", "one_way": "rerank q->t only",
+              "same_pool": f"GeM p={icfg.pool_p:g} (repooled)", "alt_pool": f"GeM p={alt_p:g} (repooled)"}
+    for name, label in labels.items():
+        a = acc[name]
+        print(f"{label:<22}{a['top1']:>7.3f}{a['top5']:>7.3f}{a['top10']:>7.3f}")
+    print(f"query {result['query_ms']:.1f} ms median (coarse {result['coarse_ms']:.2f} ms via index vs "
+          f"{result['coarse_brute_force_ms']:.2f} ms brute force, x{result['coarse_speed_ratio']}; rerank "
+          f"{result['rerank_ms']:.1f} ms); same top-10 as brute force in {result['brute_force_same_top10']:.0%}")
+    print(f"build {result['build_s_per_cad']:.3f} s per CAD ({index.n_cads} CADs, {index.n_templates} templates)")
+    if "scale" in result:
+        sc = result["scale"]
+        recall = sc["recall_at_{}".format(sc["k"])]
+        print(f"scale {sc['n_templates']} templates: HNSW {sc['hnsw_query_ms']:.2f} ms vs brute force "
+              f"{sc['brute_force_query_ms']:.2f} ms (x{sc['speedup']}), recall@{sc['k']} {recall:.4f}, "
+              f"build {sc['build_s']:.0f} s")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
