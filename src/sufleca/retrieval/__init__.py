@@ -33,11 +33,12 @@ from .search import (
                     retrieve,
                     search,
 )
+from .silhouette import SilhouetteFeaturizer
 from .templates import TemplateConfig, object_crop, render_templates, template_directions, template_poses
 
 __all__ = [
     "AnnIndex", "CadRecord", "CadSource", "IndexConfig", "QueryDescriptors", "RetrievalHit", "RetrievalIndex",
-    "SearchConfig", "TemplateConfig", "brute_force", "build_index", "describe_crops", "describe_query",
+    "SearchConfig", "SilhouetteFeaturizer", "TemplateConfig", "brute_force", "build_index", "describe_crops", "describe_query",
     "discover_cads", "gem_pool", "load_index", "masked_patch_descriptors", "object_crop", "patch_coverage", "patch_similarity",
     "render_templates", "retrieve", "search", "template_directions", "template_poses",
 ]
