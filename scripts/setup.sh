@@ -8,8 +8,8 @@ cd "$(dirname "$0")/.."
 extra="${1:-}"
 PY="${PYTHON:-python3}"
 
-# Debian packages for EGL/OSMesa rendering on the CPU (llvmpipe); installed only when missing.
-debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2)
+# Debian packages: EGL/OpenGL for rendering on the CPU (llvmpipe), libusb for open3d; installed only when missing.
+debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2 libusb-1.0-0)
 missing=()
 for d in "${debs[@]}"; do dpkg -s "$d" >/dev/null 2>&1 || missing+=("$d"); done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -168,7 +168,7 @@ class RansacConfig(ConfigBase):
 
     sample_size: int = 4  # minimal sample (>= 4; the release uses 7)
     sampling: str = "prosac"  # "prosac" (ordered by match weight) or "uniform"
-    scoring: str = "msac"  # "msac" or "magsac"
+    scoring: str = "magsac"  # "magsac" (sigma-marginalised, robust at high outlier rates) or "msac"
     min_iterations: int = 500
     max_iterations: int = 300_000
     confidence: float = 0.999
