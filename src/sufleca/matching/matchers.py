@@ -27,7 +27,7 @@ Every matcher returns its pairs in that order (descending similarity).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
 
 import numpy as np
 from numba import njit
@@ -38,7 +38,8 @@ from ..geometry.sampling import fps
 from ..types import Correspondences
 
 
-class Matches(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class Matches:
     """Index pairs with their cosine similarity, ordered by descending similarity.
 
     target_idx: (K,) int64 rows of the target descriptors; source_idx: (K,) int64 rows of the
@@ -53,11 +54,16 @@ class Matches(NamedTuple):
     def empty(cls) -> Matches:
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64))
 
-    def __len__(self) -> int:  # type: ignore[override]
+    def __len__(self) -> int:
         return int(self.target_idx.shape[0])
 
     def take(self, keep: np.ndarray) -> Matches:
+        """The pairs selected by an index or boolean array (order kept)."""
         return Matches(self.target_idx[keep], self.source_idx[keep], self.similarity[keep])
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """The (target, source) index pairs as a list of tuples."""
+        return list(zip(self.target_idx.tolist(), self.source_idx.tolist()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -108,7 +114,7 @@ def _check_positive_int(name: str, value: int) -> int:
 # compiled kernels
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _insert(vals, idx, r, v, j):
     """Insert (v, j) into the descending list vals[r], idx[r] (v > vals[r, -1] is known)."""
     p = vals.shape[1] - 1
@@ -126,22 +132,45 @@ def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows
 
     Keeps, per row, the k_r largest values of its row (row_vals/row_idx (Nr, k_r)) and, per
     column, the k_c largest values of its column over all blocks seen (col_vals/col_idx (Ns, k_c),
-    col_thr (Ns,) = col_vals[:, -1]). Lists are descending; entries are visited in increasing
+    col_thr (Ns,) = col_vals[:, -1]). Lists are descending; entries are offered in increasing
     index order and only a strictly larger value displaces a kept one, so ties keep lower indices.
+
+    Speed: a value can only enter a list when it exceeds the list's current last value, which
+    only grows; so each row first takes a short prefix one by one, then collects (branch-free)
+    the few later entries above the threshold reached, and offers only those. Columns collect the
+    entries above their own thresholds the same way, one row at a time.
     """
     b, ns = S.shape
     kr = row_vals.shape[1]
+    kc = col_vals.shape[1]
+    buf = np.empty(ns, dtype=np.int64)
+    prefix = min(ns, max(8 * kr, 64))
     for a in range(b):
         r = row0 + a
-        thr = row_vals[r, kr - 1]
-        for j in range(ns):
-            v = S[a, j]
-            if do_rows and v > thr:
-                _insert(row_vals, row_idx, r, v, j)
-                thr = row_vals[r, kr - 1]
-            if do_cols and v > col_thr[j]:
-                _insert(col_vals, col_idx, j, v, r)
-                col_thr[j] = col_vals[j, col_vals.shape[1] - 1]
+        if do_rows:
+            for j in range(prefix):
+                v = S[a, j]
+                if v > row_vals[r, kr - 1]:
+                    _insert(row_vals, row_idx, r, v, j)
+            thr = row_vals[r, kr - 1]
+            c = 0
+            for j in range(prefix, ns):
+                buf[c] = j
+                c += S[a, j] > thr
+            for h in range(c):
+                j = buf[h]
+                v = S[a, j]
+                if v > row_vals[r, kr - 1]:
+                    _insert(row_vals, row_idx, r, v, j)
+        if do_cols:
+            c = 0
+            for j in range(ns):
+                buf[c] = j
+                c += S[a, j] > col_thr[j]
+            for h in range(c):
+                j = buf[h]
+                _insert(col_vals, col_idx, j, S[a, j], r)
+                col_thr[j] = col_vals[j, kc - 1]
 
 
 @njit(cache=True)
@@ -213,6 +242,35 @@ def _order(ti: np.ndarray, si: np.ndarray, sv: np.ndarray) -> np.ndarray:
 # matchers on descriptors
 
 
+def _mutual_knn(t: np.ndarray, s: np.ndarray, k: int, block_size: int, one_to_one: bool) -> Matches:
+    """``mutual_knn`` on validated, normalised float32 descriptors."""
+    nt, ns = t.shape[0], s.shape[0]
+    if nt == 0 or ns == 0:
+        return Matches.empty()
+    row_vals, row_idx, _, col_idx = _topk_lists(t, s, min(k, ns), min(k, nt), block_size, True)
+    ti, si, sv = _mutual_pairs(row_vals, row_idx, col_idx)
+    order = _order(ti, si, sv)
+    ti, si, sv = ti[order], si[order], sv[order]
+    if one_to_one:
+        keep = _greedy_one_to_one(ti, si, nt, ns)
+        ti, si, sv = ti[keep], si[keep], sv[keep]
+    return Matches(ti, si, sv)
+
+
+def _nearest_neighbour(t: np.ndarray, s: np.ndarray, min_cosine: float, block_size: int) -> Matches:
+    """``nearest_neighbour`` on validated, normalised float32 descriptors."""
+    if t.shape[0] == 0 or s.shape[0] == 0:
+        return Matches.empty()
+    row_vals, row_idx, _, _ = _topk_lists(s, t, 1, 1, block_size, False)
+    si = np.arange(s.shape[0], dtype=np.int64)
+    ti = row_idx[:, 0].astype(np.int64)
+    sv = row_vals[:, 0].astype(np.float64)
+    ok = sv >= min_cosine
+    ti, si, sv = ti[ok], si[ok], sv[ok]
+    order = _order(ti, si, sv)
+    return Matches(ti[order], si[order], sv[order])
+
+
 def mutual_knn(target_desc: np.ndarray, source_desc: np.ndarray, k: int = 12, block_size: int = 2048,
                one_to_one: bool = True) -> Matches:
     """Mutual k-nearest neighbours by cosine similarity (METHOD §5.5).
@@ -231,19 +289,8 @@ def mutual_knn(target_desc: np.ndarray, source_desc: np.ndarray, k: int = 12, bl
     """
     t = as_descriptors("target_desc", target_desc)
     s = as_descriptors("source_desc", source_desc, t.shape[1])
-    k = _check_positive_int("k", k)
-    block_size = _check_positive_int("block_size", block_size)
-    nt, ns = t.shape[0], s.shape[0]
-    if nt == 0 or ns == 0:
-        return Matches.empty()
-    row_vals, row_idx, _, col_idx = _topk_lists(t, s, min(k, ns), min(k, nt), block_size, True)
-    ti, si, sv = _mutual_pairs(row_vals, row_idx, col_idx)
-    order = _order(ti, si, sv)
-    ti, si, sv = ti[order], si[order], sv[order]
-    if one_to_one:
-        keep = _greedy_one_to_one(ti, si, nt, ns)
-        ti, si, sv = ti[keep], si[keep], sv[keep]
-    return Matches(ti, si, sv)
+    return _mutual_knn(t, s, _check_positive_int("k", k), _check_positive_int("block_size", block_size),
+                       bool(one_to_one))
 
 
 def mutual_nn(target_desc: np.ndarray, source_desc: np.ndarray, block_size: int = 2048) -> Matches:
@@ -269,19 +316,9 @@ def nearest_neighbour(target_desc: np.ndarray, source_desc: np.ndarray, min_cosi
     """
     t = as_descriptors("target_desc", target_desc)
     s = as_descriptors("source_desc", source_desc, t.shape[1])
-    block_size = _check_positive_int("block_size", block_size)
     if not np.isfinite(min_cosine):
         raise InputError(f"min_cosine: must be finite, got {min_cosine!r}")
-    if t.shape[0] == 0 or s.shape[0] == 0:
-        return Matches.empty()
-    row_vals, row_idx, _, _ = _topk_lists(s, t, 1, 1, block_size, False)
-    si = np.arange(s.shape[0], dtype=np.int64)
-    ti = row_idx[:, 0].astype(np.int64)
-    sv = row_vals[:, 0].astype(np.float64)
-    ok = sv >= min_cosine
-    ti, si, sv = ti[ok], si[ok], sv[ok]
-    order = _order(ti, si, sv)
-    return Matches(ti[order], si[order], sv[order])
+    return _nearest_neighbour(t, s, float(min_cosine), _check_positive_int("block_size", block_size))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -330,13 +367,13 @@ def match(target_desc: np.ndarray, source_desc: np.ndarray, q_cam: np.ndarray, p
     q = _as_points("q_cam", q_cam, t.shape[0])
     p = _as_points("p_cad", p_cad, s.shape[0])
     if cfg.method == "mutual_knn":
-        m = _fps_cap(mutual_knn(t, s, cfg.k, cfg.block_size), p, cfg.max_matches, cfg.seed)
+        m = _fps_cap(_mutual_knn(t, s, cfg.k, cfg.block_size, True), p, cfg.max_matches, cfg.seed)
     elif cfg.method == "mutual_nn":
-        m = _fps_cap(mutual_nn(t, s, cfg.block_size), p, cfg.max_matches, cfg.seed)
+        m = _fps_cap(_mutual_knn(t, s, 1, cfg.block_size, False), p, cfg.max_matches, cfg.seed)
     elif cfg.method == "nn":
         ti_sub = fps(q, cfg.nn_max_points, seed=cfg.seed)
         si_sub = fps(p, cfg.nn_max_points, seed=cfg.seed)
-        sub = nearest_neighbour(t[ti_sub], s[si_sub], cfg.nn_min_cosine, cfg.block_size)
+        sub = _nearest_neighbour(t[ti_sub], s[si_sub], cfg.nn_min_cosine, cfg.block_size)
         m = Matches(ti_sub[sub.target_idx], si_sub[sub.source_idx], sub.similarity)
         m = _fps_cap(m, p, cfg.nn_max_matches, cfg.seed)
     else:  # MatcherConfig validates the method; this guards hand-built objects
