@@ -50,19 +50,24 @@ from sufleca.retrieval import (
     search,
 )
 from sufleca.retrieval.ann import AnnIndex, brute_force
+from sufleca.retrieval.silhouette import SilhouetteFeaturizer
 
 MIN_MASK_PIXELS = 500
 
 
-def pick_featurizer(spec: str | None):
-    """The requested featuriser; for "default", the shipped trained model, else the random double."""
+def pick_featurizer(spec: str):
+    """(featuriser, name, note). "auto": the shipped trained model when it loads, else the
+    training-free silhouette baseline; "silhouette"; anything else goes to ``load_featurizer``."""
+    if spec == "silhouette":
+        return SilhouetteFeaturizer(), "silhouette", None
+    if spec != "auto":
+        return load_featurizer(spec), spec, None
     try:
-        return load_featurizer(spec), spec or "default", None
+        return load_featurizer("default"), "default", None
     except (SuflecaError, FileNotFoundError) as exc:
-        if spec not in (None, "default"):
-            raise
-        note = f"trained default model unavailable ({str(exc).splitlines()[0]}); used the random double"
-        return load_featurizer("random"), "random", note
+        note = (f"trained default model unavailable ({str(exc).splitlines()[0]}); used the training-free "
+                f"silhouette baseline")
+        return SilhouetteFeaturizer(), "silhouette", note
 
 
 def make_queries(n_scenes: int, seed: int):
@@ -152,41 +157,34 @@ def scale_section(pooled: np.ndarray, queries: np.ndarray, n: int, icfg: IndexCo
             f"recall_at_{k}": round(float(np.mean(recall)), 4), "n_queries": len(queries)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="default", help="featuriser (default: the shipped model, else random)")
-    ap.add_argument("--scenes", type=int, default=48, help="query scenes (one frame each)")
-    ap.add_argument("--per-category", type=int, default=24, help="minimum CADs per category in the library")
-    ap.add_argument("--scale-templates", type=int, default=240_000, help="0 skips the scale section")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "retrieval.json"))
-    args = ap.parse_args(argv)
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
-
-    feat, feat_name, note = pick_featurizer(args.model)
-    print(f"featuriser: {feat_name} ({type(feat).__name__}, {feat.weights_hash[:12]}, input {feat.input_size}, "
-          f"dim {feat.dim})" + (f"\nnote: {note}" if note else ""))
-    t0 = time.perf_counter()
-    queries, shapes = make_queries(args.scenes, args.seed)
-    t_scenes = time.perf_counter() - t0
-    sources = library_sources(shapes, args.per_category, args.seed)
-    print(f"{len(queries)} queries from {args.scenes} frames ({t_scenes:.0f} s); library {len(sources)} CADs")
-
-    tcfg, icfg, scfg = TemplateConfig(), IndexConfig(), SearchConfig()
+def build(sources, feat, tcfg: TemplateConfig, icfg: IndexConfig) -> tuple[RetrievalIndex, float]:
+    """Build (through the on-disk path) and return the index held in memory, and the seconds taken."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         index = build_index(sources, feat, tcfg, icfg, out=Path(tmp) / "bench.idx")
         build_s = time.perf_counter() - t0
         index.patches = np.array(index.patches)  # into memory before the folder goes
+    return index, build_s
 
+
+LABELS = {"index": "all CADs (ANN)", "brute_force": "all CADs (brute)", "gated": "category gate",
+          "coarse_only": "coarse only", "one_way": "rerank q->t only"}
+
+
+def evaluate(feat, name: str, note: str | None, queries, sources, full: bool) -> tuple[dict, np.ndarray, RetrievalIndex]:
+    """Accuracy and timings of one featuriser; ``full`` adds the brute-force baseline and ablations."""
+    tcfg, icfg, scfg = TemplateConfig(), IndexConfig(), SearchConfig()
+    print(f"featuriser: {name} ({type(feat).__name__}, {feat.weights_hash[:12]}, input {feat.input_size}, "
+          f"dim {feat.dim})" + (f"; note: {note}" if note else ""), flush=True)
+    index, build_s = build(sources, feat, tcfg, icfg)
     alt_p = 1.0 if icfg.pool_p != 1.0 else 3.0
-    index_alt, index_same = repooled(index, alt_p), repooled(index, icfg.pool_p)
-    rows = {"index": [], "brute_force": [], "gated": [], "coarse_only": [], "one_way": [], "same_pool": [],
-            "alt_pool": []}
+    if full:
+        index_alt, index_same = repooled(index, alt_p), repooled(index, icfg.pool_p)
+    rows: dict[str, list[int]] = {k: [] for k in ("index", "gated")}
+    if full:
+        rows.update({k: [] for k in ("brute_force", "coarse_only", "one_way", "same_pool", "alt_pool")})
     t_query, t_coarse, t_coarse_bf, t_rerank, q_pooled = [], [], [], [], []
-    bf_cfg = SearchConfig(exact=True)
-    coarse_cfg = SearchConfig(rerank=False)
-    one_way_cfg = SearchConfig(symmetric=False)
+    bf_cfg, coarse_cfg, one_way_cfg = SearchConfig(exact=True), SearchConfig(rerank=False), SearchConfig(symmetric=False)
     agree = 0
     for img, mask, cat, cad_id, _ in queries:
         tm: dict[str, float] = {}
@@ -197,13 +195,15 @@ def main(argv: list[str] | None = None) -> int:
         t_coarse.append(tm["coarse_ms"])
         t_rerank.append(tm["rerank_ms"])
         q_pooled.append(q.pooled)
+        rows["index"].append(rank_of(hits, cad_id))
+        rows["gated"].append(rank_of(search(q, index, cat, 10, scfg), cad_id))
+        if not full:
+            continue
         tb: dict[str, float] = {}
         hits_bf = search(q, index, None, 10, bf_cfg, timings=tb)
         t_coarse_bf.append(tb["coarse_ms"])
         agree += [h.cad_id for h in hits] == [h.cad_id for h in hits_bf]
-        rows["index"].append(rank_of(hits, cad_id))
         rows["brute_force"].append(rank_of(hits_bf, cad_id))
-        rows["gated"].append(rank_of(search(q, index, cat, 10, scfg), cad_id))
         rows["coarse_only"].append(rank_of(search(q, index, None, 10, coarse_cfg), cad_id))
         rows["one_way"].append(rank_of(search(q, index, None, 10, one_way_cfg), cad_id))
         rows["same_pool"].append(rank_of(search(q, index_same, None, 10, scfg), cad_id))
@@ -218,45 +218,87 @@ def main(argv: list[str] | None = None) -> int:
         "n_cads": index.n_cads,
         "n_templates": index.n_templates,
         "n_queries": len(queries),
-        "featurizer": feat_name, "featurizer_class": type(feat).__name__, "weights_hash": feat.weights_hash,
+        "featurizer": name, "featurizer_class": type(feat).__name__, "weights_hash": feat.weights_hash,
         "featurizer_note": note,
-        "gated": acc["gated"], "coarse_only": acc["coarse_only"], "brute_force": acc["brute_force"],
-        "rerank_query_to_template_only": acc["one_way"],
-        f"pool_p_{icfg.pool_p:g}_from_stored_patches": acc["same_pool"],
-        f"pool_p_{alt_p:g}_from_stored_patches": acc["alt_pool"],
-        "brute_force_same_top10": round(agree / len(queries), 4),
+        "gated": acc["gated"],
         "coarse_ms": round(float(np.median(t_coarse)), 3),
-        "coarse_brute_force_ms": round(float(np.median(t_coarse_bf)), 3),
-        "coarse_speed_ratio": round(float(np.median(t_coarse_bf) / np.median(t_coarse)), 2),
         "rerank_ms": round(float(np.median(t_rerank)), 2),
-        "ann_kind": sorted({index.ann_kind(c) for c in index.categories}),
         "build_s": round(build_s, 1),
-        "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(), "search_config": scfg.to_dict(),
-        "machine": f"{platform.machine()} {os.cpu_count()} cores (shared), torch {torch.__version__}",
     }
+    labels = dict(LABELS)
+    if full:
+        labels.update({"same_pool": f"GeM p={icfg.pool_p:g} (repooled)", "alt_pool": f"GeM p={alt_p:g} (repooled)"})
+        result.update({
+            "brute_force": acc["brute_force"], "coarse_only": acc["coarse_only"],
+            "rerank_query_to_template_only": acc["one_way"],
+            f"pool_p_{icfg.pool_p:g}_from_stored_patches": acc["same_pool"],
+            f"pool_p_{alt_p:g}_from_stored_patches": acc["alt_pool"],
+            "brute_force_same_top10": round(agree / len(queries), 4),
+            "coarse_brute_force_ms": round(float(np.median(t_coarse_bf)), 3),
+            "coarse_speed_ratio": round(float(np.median(t_coarse_bf) / np.median(t_coarse)), 2),
+            "ann_kind": sorted({index.ann_kind(c) for c in index.categories}),
+            "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(), "search_config": scfg.to_dict(),
+        })
+    print(f"\n{name}: {'':<14}{'top1':>7}{'top5':>7}{'top10':>7}")
+    for key, label in labels.items():
+        if key in acc:
+            a = acc[key]
+            print(f"  {label:<22}{a['top1']:>7.3f}{a['top5']:>7.3f}{a['top10']:>7.3f}")
+    line = f"  query {result['query_ms']:.1f} ms median (coarse {result['coarse_ms']:.2f} ms"
+    if full:
+        line += (f" via index vs {result['coarse_brute_force_ms']:.2f} ms brute force, "
+                 f"x{result['coarse_speed_ratio']}")
+    line += f"; rerank {result['rerank_ms']:.1f} ms)"
+    if full:
+        line += f"; same top-10 as brute force in {result['brute_force_same_top10']:.0%}"
+    print(line)
+    print(f"  build {result['build_s_per_cad']:.3f} s per CAD ({index.n_cads} CADs, {index.n_templates} templates)\n",
+          flush=True)
+    return result, np.stack(q_pooled), index
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="auto", help="featuriser: auto (the shipped model, else the silhouette "
+                    "baseline), silhouette, random, default, or a model file")
+    ap.add_argument("--peers", nargs="*", default=["random"], help="featurisers also evaluated (accuracy, speed)")
+    ap.add_argument("--scenes", type=int, default=48, help="query scenes (one frame each)")
+    ap.add_argument("--per-category", type=int, default=24, help="minimum CADs per category in the library")
+    ap.add_argument("--scale-templates", type=int, default=240_000, help="0 skips the scale section")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "retrieval.json"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+    t0 = time.perf_counter()
+    queries, shapes = make_queries(args.scenes, args.seed)
+    t_scenes = time.perf_counter() - t0
+    sources = library_sources(shapes, args.per_category, args.seed)
+    print(f"{len(queries)} queries from {args.scenes} frames ({t_scenes:.0f} s); library {len(sources)} CADs")
+
+    feat, name, note = pick_featurizer(args.model)
+    result, q_pooled, index = evaluate(feat, name, note, queries, sources, full=True)
+    result["machine"] = f"{platform.machine()} {os.cpu_count()} cores (shared), torch {torch.__version__}"
     if args.scale_templates > 0:
         print(f"scale: HNSW over {args.scale_templates} synthetic templates ...", flush=True)
-        result["scale"] = scale_section(index.pooled, np.stack(q_pooled), args.scale_templates, icfg, args.seed,
+        icfg, scfg = IndexConfig(), SearchConfig()
+        result["scale"] = scale_section(index.pooled, q_pooled, args.scale_templates, icfg, args.seed,
                                         scfg.ef_search, scfg.coarse_k)
-
-    print()
-    print(f"{'':<22}{'top1':>7}{'top5':>7}{'top10':>7}")
-    labels = {"index": "all CADs (ANN)", "brute_force": "all CADs (brute)", "gated": "category gate",
-              "coarse_only": "coarse only", "one_way": "rerank q->t only",
-              "same_pool": f"GeM p={icfg.pool_p:g} (repooled)", "alt_pool": f"GeM p={alt_p:g} (repooled)"}
-    for name, label in labels.items():
-        a = acc[name]
-        print(f"{label:<22}{a['top1']:>7.3f}{a['top5']:>7.3f}{a['top10']:>7.3f}")
-    print(f"query {result['query_ms']:.1f} ms median (coarse {result['coarse_ms']:.2f} ms via index vs "
-          f"{result['coarse_brute_force_ms']:.2f} ms brute force, x{result['coarse_speed_ratio']}; rerank "
-          f"{result['rerank_ms']:.1f} ms); same top-10 as brute force in {result['brute_force_same_top10']:.0%}")
-    print(f"build {result['build_s_per_cad']:.3f} s per CAD ({index.n_cads} CADs, {index.n_templates} templates)")
-    if "scale" in result:
         sc = result["scale"]
         recall = sc["recall_at_{}".format(sc["k"])]
         print(f"scale {sc['n_templates']} templates: HNSW {sc['hnsw_query_ms']:.2f} ms vs brute force "
               f"{sc['brute_force_query_ms']:.2f} ms (x{sc['speedup']}), recall@{sc['k']} {recall:.4f}, "
               f"build {sc['build_s']:.0f} s")
+    del index
+    peers = {}
+    for spec in args.peers:
+        if spec == name:
+            continue
+        pf, pname, pnote = pick_featurizer(spec)
+        keep = ("top1", "top5", "top10", "gated", "query_ms", "build_s_per_cad", "weights_hash", "featurizer_class")
+        peers[pname] = {k: v for k, v in evaluate(pf, pname, pnote, queries, sources, full=False)[0].items()
+                        if k in keep}
+    result["peers"] = peers
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

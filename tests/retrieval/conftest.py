@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from sufleca.retrieval import CadRecord, IndexConfig, RetrievalIndex, TemplateConfig
+from sufleca.retrieval.index import index_key
 from sufleca.retrieval.silhouette import SilhouetteFeaturizer
 
 
@@ -54,7 +55,8 @@ def make_synthetic_index(n_cads=30, views=6, dim=16, categories=("chair", "table
     patches = rng.normal(size=(int(counts.sum()), dim))
     patches = (patches / np.linalg.norm(patches, axis=1, keepdims=True)).astype(np.float16)
     icfg = IndexConfig(ann=ann, exact_max=exact_max)
-    meta = {"weights_hash": "aaaa", "featurizer": "FakeFeaturizer", "input_size": 64, "dim": dim, "key": "k",
+    meta = {"weights_hash": "aaaa", "featurizer": "FakeFeaturizer", "input_size": 64, "dim": dim,
+            "key": index_key("aaaa", 64, dim, TemplateConfig(), icfg),
             "template_config": TemplateConfig().to_dict(), "index_config": icfg.to_dict(), "build_seconds": 0.0}
     return RetrievalIndex(meta=meta, cads=cads, pooled=pooled, template_cad=np.repeat(np.arange(n_cads), views),
                           template_view=np.tile(np.arange(views), n_cads), patch_start=starts, patch_count=counts,

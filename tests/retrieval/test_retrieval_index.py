@@ -90,6 +90,12 @@ def test_refuses_stale_and_foreign_folders(tmp_path, synthetic_index):
     assert (other / "keep.txt").read_text() == "x"
     with pytest.raises(InputError, match="no manifest"):
         load_index(other)
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["index_config"]["pool_p"] = 2.0  # edited by hand: no longer matches its key
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(StaleCacheError, match="does not match"):
+        load_index(path)
+    idx.save(path)
     (path / "patches.f16").write_bytes(b"\0" * 10)
     with pytest.raises(InputError, match="patches.f16"):
         load_index(path)

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigBase
-from ..errors import ConfigError, InputError, StaleCacheError
+from ..errors import ConfigError, InputError, StaleCacheError, SuflecaError
 from ..render.mesh import Mesh, load_mesh, mesh_hash
 from .ann import ANN_KINDS, AnnIndex, brute_force
 from .pooling import gem_pool, masked_patch_descriptors
@@ -169,8 +169,10 @@ def discover_cads(mesh_dirs: Sequence[str | os.PathLike], categories: Mapping[st
     return out
 
 
-def _index_key(weights_hash: str, input_size: int, dim: int, template_config: TemplateConfig,
-               index_config: IndexConfig) -> str:
+def index_key(weights_hash: str, input_size: int, dim: int, template_config: TemplateConfig,
+              index_config: IndexConfig) -> str:
+    """16-hex-digit key of an index: the featuriser's weights hash, input size and dim, the template
+    config and the descriptor-changing fields of the index config."""
     blob = json.dumps({"weights_hash": weights_hash, "input_size": int(input_size), "dim": int(dim),
                        "templates": template_config.to_dict(), "index": index_config.key_dict()},
                       sort_keys=True, separators=(",", ":"))
@@ -442,8 +444,17 @@ class RetrievalIndex:
                 if not f.is_file():
                     raise InputError(f"retrieval index {str(root)!r}: missing {entry['file']}")
                 ann[entry["category"]] = AnnIndex.from_bytes(np.fromfile(f, dtype=np.uint8), kind=entry["kind"])
-        meta = {k: manifest[k] for k in ("weights_hash", "featurizer", "input_size", "dim", "key",
-                                          "template_config", "index_config", "build_seconds")}
+        try:
+            meta = {k: manifest[k] for k in ("weights_hash", "featurizer", "input_size", "dim", "key",
+                                              "template_config", "index_config", "build_seconds")}
+            key = index_key(meta["weights_hash"], meta["input_size"], meta["dim"],
+                             TemplateConfig.from_dict(meta["template_config"]),
+                             IndexConfig.from_dict(meta["index_config"]))
+        except (KeyError, TypeError, SuflecaError) as exc:
+            raise InputError(f"retrieval index {str(root)!r}: incomplete or invalid manifest ({exc})") from None
+        if key != meta["key"]:
+            raise StaleCacheError(f"retrieval index {str(root)!r}: its key {meta['key']} does not match its "
+                                  f"recorded configs ({key}); rebuild it")
         meta["path"] = str(root)
         index = cls(meta=meta, cads=cads, ann=ann, skipped=manifest.get("skipped", []), patches=patches,
                     **arrays)
@@ -577,7 +588,7 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
             raise InputError("retrieval index: no CAD could be indexed"
                              + (f" ({skipped[0]['cad_id']}: {skipped[0]['reason']})" if skipped else ""))
         meta = {"weights_hash": str(featurizer.weights_hash), "featurizer": type(featurizer).__name__,
-                "input_size": size, "dim": dim, "key": _index_key(featurizer.weights_hash, size, dim, tcfg, icfg),
+                "input_size": size, "dim": dim, "key": index_key(featurizer.weights_hash, size, dim, tcfg, icfg),
                 "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(),
                 "build_seconds": round(time.perf_counter() - t0, 3)}
         if patches is None:  # streamed to tmp/patches.f16
