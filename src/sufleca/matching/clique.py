@@ -213,14 +213,29 @@ def _branch_and_bound(nbr, n, budget):
     return best[:best_size].copy(), expansions, exact
 
 
-def _pack_rows(adj: np.ndarray) -> np.ndarray:
-    """Bool (n, n) -> (n, W) uint64 bitsets, bit j of row i = adj[i, j]."""
+@njit(cache=True)
+def _pack_permuted(adj, perm):
+    """Bitsets (n, W) uint64 of the graph relabelled by ``perm``: bit b of row a = adj[perm[a], perm[b]]."""
     n = adj.shape[0]
     W = max(1, (n + 63) // 64)
-    padded = np.zeros((n, W * 64), dtype=bool)
-    padded[:, :n] = adj
-    packed = np.packbits(padded, axis=1, bitorder="little")
-    return np.ascontiguousarray(packed).view("<u8").astype(np.uint64, copy=False).reshape(n, W)
+    nbr = np.zeros((n, W), dtype=np.uint64)
+    for a in range(n):
+        row = adj[perm[a]]
+        for b in range(n):
+            if row[perm[b]]:
+                nbr[a, b >> 6] |= np.uint64(1) << np.uint64(b & 63)
+    return nbr
+
+
+def _max_clique(a: np.ndarray, budget: int) -> CliqueResult:
+    """``max_clique`` on a validated bool adjacency (symmetric, False diagonal)."""
+    n = a.shape[0]
+    if n == 0:
+        return CliqueResult(np.zeros(0, dtype=np.int64), 0, True)
+    degree = a.sum(axis=1)
+    perm = np.lexsort((np.arange(n), -degree)).astype(np.int64)  # degree descending, then index
+    nodes, expansions, exact = _branch_and_bound(_pack_permuted(a, perm), n, int(budget))
+    return CliqueResult(np.sort(perm[nodes]).astype(np.int64), int(expansions), bool(exact))
 
 
 def check_adjacency(adj: np.ndarray, name: str = "adj") -> np.ndarray:
@@ -256,15 +271,7 @@ def max_clique(adj: np.ndarray, budget: int = 20000) -> CliqueResult:
     """
     if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
         raise InputError(f"budget: must be an integer >= 1, got {budget!r}")
-    a = check_adjacency(adj)
-    n = a.shape[0]
-    if n == 0:
-        return CliqueResult(np.zeros(0, dtype=np.int64), 0, True)
-    degree = a.sum(axis=1)
-    perm = np.lexsort((np.arange(n), -degree))  # by degree descending, then index
-    nbr = _pack_rows(a[np.ix_(perm, perm)])
-    nodes, expansions, exact = _branch_and_bound(nbr, n, int(budget))
-    return CliqueResult(np.sort(perm[nodes]).astype(np.int64), int(expansions), bool(exact))
+    return _max_clique(check_adjacency(adj), int(budget))
 
 
 def is_clique(adj: np.ndarray, nodes: np.ndarray) -> bool:

@@ -18,11 +18,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from numba import njit
 
 from ..config import FilterConfig
 from ..errors import InputError
 from ..types import Correspondences
-from .clique import check_adjacency, max_clique
+from .clique import _max_clique, check_adjacency
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,27 +60,79 @@ def _as_pairs(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return qa, pa
 
 
-def _sq_dists(x: np.ndarray) -> np.ndarray:
-    """(N,N) squared Euclidean distances of the rows of x (N,3), exact differences (no Gram trick)."""
-    d = np.zeros((x.shape[0], x.shape[0]))
-    for k in range(x.shape[1]):
-        diff = x[:, k, None] - x[None, :, k]
-        d += diff * diff
-    return d
+@njit(cache=True)
+def _pair_psi(q, p):
+    """ψ_ij = ½ log(‖q_i−q_j‖² / ‖p_i−p_j‖²) (K,) over pairs i < j with both distances > 0."""
+    n = q.shape[0]
+    psi = np.empty(max(n * (n - 1) // 2, 0))
+    k = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            a0 = q[i, 0] - q[j, 0]
+            a1 = q[i, 1] - q[j, 1]
+            a2 = q[i, 2] - q[j, 2]
+            b0 = p[i, 0] - p[j, 0]
+            b1 = p[i, 1] - p[j, 1]
+            b2 = p[i, 2] - p[j, 2]
+            dq = a0 * a0 + a1 * a1 + a2 * a2
+            dp = b0 * b0 + b1 * b1 + b2 * b2
+            if dq > 0.0 and dp > 0.0:
+                psi[k] = 0.5 * np.log(dq / dp)
+                k += 1
+    return psi[:k]
 
 
-def _scale_from_pairs(dq: np.ndarray, dp: np.ndarray, n_bins: int) -> float | None:
-    """ŝ from the squared pair distances dq, dp (K,) of the two sides (see ``scale_mode``)."""
-    ok = (dq > 0) & (dp > 0)
-    if not np.any(ok):
-        return None
-    psi = 0.5 * np.log(dq[ok] / dp[ok])
-    lo, hi = float(psi.min()), float(psi.max())
+@njit(cache=True)
+def _mode_centre(psi, n_bins):
+    """Centre of the fullest of ``n_bins`` equal bins over [min ψ, max ψ] (K >= 1 values).
+
+    Bin b holds lo + b w <= ψ < lo + (b+1) w (the last bin also holds hi); ties go to the lowest
+    bin; (lo + hi) / 2 when all values are equal.
+    """
+    lo = psi[0]
+    hi = psi[0]
+    for t in range(psi.shape[0]):
+        lo = min(lo, psi[t])
+        hi = max(hi, psi[t])
     if hi - lo <= 1e-12 * max(1.0, abs(lo)):
-        return float(np.exp(0.5 * (lo + hi)))
-    counts, edges = np.histogram(psi, bins=int(n_bins), range=(lo, hi))
-    b = int(np.argmax(counts))
-    return float(np.exp(0.5 * (edges[b] + edges[b + 1])))
+        return 0.5 * (lo + hi)
+    counts = np.zeros(n_bins, dtype=np.int64)
+    inv_w = n_bins / (hi - lo)
+    for t in range(psi.shape[0]):
+        b = int((psi[t] - lo) * inv_w)
+        counts[min(max(b, 0), n_bins - 1)] += 1
+    best = 0
+    for b in range(1, n_bins):
+        if counts[b] > counts[best]:
+            best = b
+    return lo + (best + 0.5) * ((hi - lo) / n_bins)
+
+
+@njit(cache=True)
+def _graph_from(q, p, s2, beta):
+    """(N,N) bool: |‖q_i−q_j‖² − s2 ‖p_i−p_j‖²| < beta s2 ‖p_i−p_j‖² for i != j."""
+    n = q.shape[0]
+    adj = np.zeros((n, n), dtype=np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            a0 = q[i, 0] - q[j, 0]
+            a1 = q[i, 1] - q[j, 1]
+            a2 = q[i, 2] - q[j, 2]
+            b0 = p[i, 0] - p[j, 0]
+            b1 = p[i, 1] - p[j, 1]
+            b2 = p[i, 2] - p[j, 2]
+            pred = s2 * (b0 * b0 + b1 * b1 + b2 * b2)
+            if abs(a0 * a0 + a1 * a1 + a2 * a2 - pred) < beta * pred:
+                adj[i, j] = True
+    for i in range(n):
+        for j in range(i + 1, n):
+            adj[j, i] = adj[i, j]
+    return adj
+
+
+def _scale_from(q: np.ndarray, p: np.ndarray, n_bins: int) -> float | None:
+    psi = _pair_psi(q, p)
+    return float(np.exp(_mode_centre(psi, int(n_bins)))) if psi.size else None
 
 
 def _check_bins(n_bins: int) -> int:
@@ -95,13 +148,6 @@ def _check_scale_beta(scale: float, beta: float) -> None:
         raise InputError(f"beta: must be finite and > 0, got {beta!r}")
 
 
-def _graph_from(Dq: np.ndarray, Dp: np.ndarray, scale: float, beta: float) -> np.ndarray:
-    pred = (float(scale) ** 2) * Dp
-    adj = np.abs(Dq - pred) < beta * pred
-    np.fill_diagonal(adj, False)
-    return adj
-
-
 def scale_mode(q: np.ndarray, p: np.ndarray, n_bins: int = 60) -> float | None:
     """Dominant isotropic scale ŝ between matched point sets (METHOD §5.6).
 
@@ -111,15 +157,15 @@ def scale_mode(q: np.ndarray, p: np.ndarray, n_bins: int = 60) -> float | None:
 
     Returns:
         ŝ = exp(centre of the fullest bin of ψ_ij = ½ log(‖q_i−q_j‖²/‖p_i−p_j‖²)) over pairs i < j,
-        skipping pairs with a zero distance on either side; the lowest such bin on ties; exp(ψ)
-        when all ψ are equal. None when no pair is usable (N < 2, all points coincident).
+        skipping pairs with a zero distance on either side. The bins split [min ψ, max ψ] into
+        ``n_bins`` equal half-open intervals (the last one closed); ties go to the lowest bin;
+        exp(ψ) when all ψ are equal. None when no pair is usable (N < 2, coincident points).
     """
     qa, pa = _as_pairs(q, p)
     n_bins = _check_bins(n_bins)
     if qa.shape[0] < 2:
         return None
-    iu = np.triu_indices(qa.shape[0], 1)
-    return _scale_from_pairs(_sq_dists(qa)[iu], _sq_dists(pa)[iu], n_bins)
+    return _scale_from(qa, pa, n_bins)
 
 
 def consensus_graph(q: np.ndarray, p: np.ndarray, scale: float, beta: float) -> np.ndarray:
@@ -134,7 +180,7 @@ def consensus_graph(q: np.ndarray, p: np.ndarray, scale: float, beta: float) -> 
     """
     qa, pa = _as_pairs(q, p)
     _check_scale_beta(scale, beta)
-    return _graph_from(_sq_dists(qa), _sq_dists(pa), scale, beta)
+    return _graph_from(qa, pa, float(scale) ** 2, float(beta))
 
 
 def _check_clique(c_idx: np.ndarray, n: int) -> np.ndarray:
@@ -217,13 +263,11 @@ def filter_correspondences(corr: Correspondences, cfg: FilterConfig | None = Non
     if n < 2:
         return corr, FilterInfo(None, 0, n, 0, True, False)
     qa, pa = _as_pairs(corr.q_cam, corr.p_cad)
-    Dq, Dp = _sq_dists(qa), _sq_dists(pa)
-    iu = np.triu_indices(n, 1)
-    scale = _scale_from_pairs(Dq[iu], Dp[iu], cfg.n_bins)
+    scale = _scale_from(qa, pa, cfg.n_bins)
     if scale is None:
         return corr, FilterInfo(None, 0, n, 0, True, False)
-    adj = _graph_from(Dq, Dp, scale, cfg.beta)
-    clique = max_clique(adj, cfg.clique_budget)
+    adj = _graph_from(qa, pa, scale ** 2, float(cfg.beta))
+    clique = _max_clique(adj, cfg.clique_budget)  # symmetric with a False diagonal by construction
     keep, applied = _gate(adj, clique.nodes, cfg.delta, cfg.min_gated)
     out = corr.subset(keep) if applied else corr
     return out, FilterInfo(float(scale), clique.size, int(keep.size), clique.expansions, clique.exact,
