@@ -16,13 +16,15 @@ METHOD §5.5 and supplement C. Three matchers, chosen by ``MatcherConfig.method`
 
 Similarity is the cosine: descriptor rows are L2-normalised here (a no-op for the unit rows the
 feature model produces; an all-zero row stays zero and has similarity 0 with everything). It is
-computed in float32 in row blocks of ``block_size`` rows, so memory stays O(block_size * N) for any
-problem size; the top-k lists are kept by a compiled single pass over each block.
+computed in float32 (torch matrix products on the CPU) in row blocks of ``block_size`` rows, so
+memory stays O(block_size * N) for any problem size; the top-k lists are kept by a compiled single
+pass over each block.
 
 Tie-breaking is fixed, so results are deterministic: among equal similarities the lower index is the
 nearer neighbour (top-k lists keep the lowest indices), and the greedy one-to-one step visits
 candidates by descending similarity, then ascending target index, then ascending source index.
-Every matcher returns its pairs in that order (descending similarity).
+The mutual matchers return their pairs in that order; the NN baseline by descending similarity,
+then ascending source index.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import torch
 from numba import njit
 
 from ..config import MatcherConfig
@@ -88,8 +91,9 @@ def as_descriptors(name: str, desc: np.ndarray, dim: int | None = None) -> np.nd
     out = np.ascontiguousarray(arr, dtype=np.float32)
     if not np.all(np.isfinite(out)):
         raise InputError(f"{name}: contains NaN or inf")
-    norms = np.sqrt(np.einsum("ij,ij->i", out, out, dtype=np.float64))
-    if out.shape[0] and not np.all(np.abs(norms - 1.0) < 1e-6):
+    sq = np.einsum("ij,ij->i", out, out)
+    if out.shape[0] and not np.all(np.abs(sq - 1.0) < 1e-5):
+        norms = np.sqrt(np.einsum("ij,ij->i", out, out, dtype=np.float64))
         scale = np.where(norms > 0, 1.0 / np.maximum(norms, 1e-300), 0.0).astype(np.float32)
         out = out * scale[:, None]
     return out
@@ -135,28 +139,53 @@ def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows
     col_thr (Ns,) = col_vals[:, -1]). Lists are descending; entries are offered in increasing
     index order and only a strictly larger value displaces a kept one, so ties keep lower indices.
 
-    Speed: a value can only enter a list when it exceeds the list's current last value, which
-    only grows; so each row first takes a short prefix one by one, then collects (branch-free)
-    the few later entries above the threshold reached, and offers only those. Columns collect the
-    entries above their own thresholds the same way, one row at a time.
+    Speed: split a row into k_r consecutive chunks; the smallest of the k_r chunk maxima is a lower
+    bound of the row's k_r-th largest value (the k_r maxima are k_r distinct entries at least that
+    large), so only entries >= that bound (a few dozen) can end in the list and only those are
+    offered, in index order, which leaves the final lists unchanged. Columns use the same bound
+    from chunks of rows, within the block.
     """
     b, ns = S.shape
     kr = row_vals.shape[1]
     kc = col_vals.shape[1]
     buf = np.empty(ns, dtype=np.int64)
-    prefix = min(ns, max(8 * kr, 64))
+    col_bound = np.full(ns, -np.inf, dtype=np.float32)
+    if do_cols and b >= kc:
+        rows_per_chunk = b // kc
+        chunk_max = np.empty(ns, dtype=np.float32)
+        for ch in range(kc):
+            a0 = ch * rows_per_chunk
+            a1 = b if ch == kc - 1 else a0 + rows_per_chunk
+            for j in range(ns):
+                chunk_max[j] = S[a0, j]
+            for a in range(a0 + 1, a1):
+                for j in range(ns):
+                    v = S[a, j]
+                    chunk_max[j] = max(chunk_max[j], v)
+            if ch == 0:
+                for j in range(ns):
+                    col_bound[j] = chunk_max[j]
+            else:
+                for j in range(ns):
+                    col_bound[j] = min(col_bound[j], chunk_max[j])
+    cols_per_chunk = ns // kr
     for a in range(b):
         r = row0 + a
         if do_rows:
-            for j in range(prefix):
-                v = S[a, j]
-                if v > row_vals[r, kr - 1]:
-                    _insert(row_vals, row_idx, r, v, j)
-            thr = row_vals[r, kr - 1]
+            bound = -np.inf
+            if cols_per_chunk >= 1:
+                for ch in range(kr):
+                    j0 = ch * cols_per_chunk
+                    j1 = ns if ch == kr - 1 else j0 + cols_per_chunk
+                    m = S[a, j0]
+                    for j in range(j0 + 1, j1):
+                        v = S[a, j]
+                        m = max(m, v)
+                    bound = m if (ch == 0 or m < bound) else bound
             c = 0
-            for j in range(prefix, ns):
+            for j in range(ns):
                 buf[c] = j
-                c += S[a, j] > thr
+                c += S[a, j] >= bound
             for h in range(c):
                 j = buf[h]
                 v = S[a, j]
@@ -165,8 +194,9 @@ def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows
         if do_cols:
             c = 0
             for j in range(ns):
+                v = S[a, j]
                 buf[c] = j
-                c += S[a, j] > col_thr[j]
+                c += (v > col_thr[j]) & (v >= col_bound[j])
             for h in range(c):
                 j = buf[h]
                 _insert(col_vals, col_idx, j, S[a, j], r)
@@ -218,7 +248,11 @@ def _greedy_one_to_one(ti, si, n_target, n_source):
 
 def _topk_lists(rows: np.ndarray, cols: np.ndarray, k_rows: int, k_cols: int, block_size: int,
                 do_cols: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Top-k lists of ``rows @ cols.T`` along both axes, computed block by block."""
+    """Top-k lists of ``rows @ cols.T`` along both axes, computed block by block.
+
+    The blocks are float32 matrix products through torch (its CPU BLAS), the lists are kept by the
+    compiled ``_update_topk``.
+    """
     nr, nc = rows.shape[0], cols.shape[0]
     row_vals = np.full((nr, k_rows), -np.inf, dtype=np.float32)
     row_idx = np.full((nr, k_rows), -1, dtype=np.int64)
@@ -226,20 +260,17 @@ def _topk_lists(rows: np.ndarray, cols: np.ndarray, k_rows: int, k_cols: int, bl
     col_vals = np.full((nc, kc), -np.inf, dtype=np.float32)
     col_idx = np.full((nc, kc), -1, dtype=np.int64)
     col_thr = np.full(nc, -np.inf, dtype=np.float32)
-    cols_t = np.ascontiguousarray(cols.T)
+    rows_t = torch.from_numpy(rows)
+    cols_t = torch.from_numpy(cols).T
     for r0 in range(0, nr, block_size):
-        S = np.ascontiguousarray(rows[r0:r0 + block_size] @ cols_t)
+        S = torch.matmul(rows_t[r0:r0 + block_size], cols_t).numpy()
         _update_topk(S, r0, row_vals, row_idx, col_vals, col_idx, col_thr, True, do_cols)
     return row_vals, row_idx, col_vals, col_idx
 
 
-def _order(ti: np.ndarray, si: np.ndarray, sv: np.ndarray) -> np.ndarray:
-    """Permutation sorting pairs by descending similarity, then target, then source index."""
-    return np.lexsort((si, ti, -sv))
-
-
-# ---------------------------------------------------------------------------------------------
-# matchers on descriptors
+def _by_similarity(sv: np.ndarray) -> np.ndarray:
+    """Permutation by descending similarity; equal similarities keep their current order."""
+    return np.argsort(-sv, kind="stable")
 
 
 def _mutual_knn(t: np.ndarray, s: np.ndarray, k: int, block_size: int, one_to_one: bool) -> Matches:
@@ -248,8 +279,10 @@ def _mutual_knn(t: np.ndarray, s: np.ndarray, k: int, block_size: int, one_to_on
     if nt == 0 or ns == 0:
         return Matches.empty()
     row_vals, row_idx, _, col_idx = _topk_lists(t, s, min(k, ns), min(k, nt), block_size, True)
+    # pairs come by ascending target, and within a target by descending similarity then ascending
+    # source: a stable sort on similarity alone gives (-similarity, target, source) order
     ti, si, sv = _mutual_pairs(row_vals, row_idx, col_idx)
-    order = _order(ti, si, sv)
+    order = _by_similarity(sv)
     ti, si, sv = ti[order], si[order], sv[order]
     if one_to_one:
         keep = _greedy_one_to_one(ti, si, nt, ns)
@@ -267,7 +300,7 @@ def _nearest_neighbour(t: np.ndarray, s: np.ndarray, min_cosine: float, block_si
     sv = row_vals[:, 0].astype(np.float64)
     ok = sv >= min_cosine
     ti, si, sv = ti[ok], si[ok], sv[ok]
-    order = _order(ti, si, sv)
+    order = _by_similarity(sv)  # ties: ascending source index
     return Matches(ti[order], si[order], sv[order])
 
 

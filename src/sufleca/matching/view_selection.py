@@ -3,7 +3,9 @@
     V* = argmax_V  (1/|Q|) sum_{q in Q}  max_{p in V}  f_I(q) . f_V(p)
 
 with Q the (FPS-subsampled) target points and f unit descriptors, i.e. the mean over target points
-of their nearest-neighbour cosine similarity in each view.
+of their nearest-neighbour cosine similarity in each view. The similarities are float32 matrix
+products (torch on the CPU) in blocks of target rows; each view is scored on its own, so identical
+views get identical scores.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from ..errors import InputError
 from .matchers import as_descriptors
@@ -44,15 +47,16 @@ def view_scores(target_desc: np.ndarray, view_descs: np.ndarray | Sequence[np.nd
     if isinstance(block_size, bool) or not isinstance(block_size, (int, np.integer)) or block_size < 1:
         raise InputError(f"block_size: must be an integer >= 1, got {block_size!r}")
     scores = np.full(len(views), -np.inf, dtype=np.float64)
+    t_t = torch.from_numpy(t)
     for v, desc in enumerate(views):
         d = as_descriptors(f"view_descs[{v}]", desc, t.shape[1])
         if t.shape[0] == 0 or d.shape[0] == 0:
             continue
-        d_t = np.ascontiguousarray(d.T)
+        d_t = torch.from_numpy(d).T
         total = 0.0
         for r0 in range(0, t.shape[0], block_size):
-            best = (t[r0:r0 + block_size] @ d_t).max(axis=1)
-            total += float(best.sum(dtype=np.float64))
+            best = torch.matmul(t_t[r0:r0 + block_size], d_t).amax(dim=1)
+            total += float(best.double().sum())
         scores[v] = total / t.shape[0]
     return scores
 
