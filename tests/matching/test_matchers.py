@@ -50,7 +50,7 @@ def _reference_mutual_knn(t, s, k, one_to_one=True):
 
 
 def _pairs(m):
-    return list(zip(m.target_idx.tolist(), m.source_idx.tolist()))
+    return m.pairs()
 
 
 def test_mutual_knn_equals_its_definition_and_finds_planted_pairs():
@@ -161,9 +161,10 @@ def test_identical_features_give_a_defined_diagonal():
     t[:, 0] = 1
     s = np.zeros((40, 8), np.float32)
     s[:, 0] = 1
-    m = mutual_knn(t, s, k=12)
-    assert _pairs(m) == [(i, i) for i in range(12)]
-    assert _pairs(mutual_nn(t, s)) == [(0, 0)]
+    for block_size in (3, 2048):
+        m = mutual_knn(t, s, k=12, block_size=block_size)
+        assert _pairs(m) == [(i, i) for i in range(12)]
+        assert _pairs(mutual_nn(t, s, block_size=block_size)) == [(0, 0)]
     nn = nearest_neighbour(t, s)
     assert set(nn.target_idx.tolist()) == {0} and len(nn) == 40
     q, p = np.zeros((30, 3)), np.zeros((40, 3))  # duplicate points too
