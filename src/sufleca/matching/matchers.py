@@ -130,6 +130,26 @@ def _insert(vals, idx, r, v, j):
     idx[r, p] = j
 
 
+@njit(cache=True, inline="always")
+def _segment_max(S, a, j0, j1):
+    """max(S[a, j0:j1]) (j1 > j0), with four independent running maxima."""
+    m0 = S[a, j0]
+    m1 = m0
+    m2 = m0
+    m3 = m0
+    j = j0 + 1
+    while j + 4 <= j1:
+        m0 = max(m0, S[a, j])
+        m1 = max(m1, S[a, j + 1])
+        m2 = max(m2, S[a, j + 2])
+        m3 = max(m3, S[a, j + 3])
+        j += 4
+    while j < j1:
+        m0 = max(m0, S[a, j])
+        j += 1
+    return max(max(m0, m1), max(m2, m3))
+
+
 @njit(cache=True)
 def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows, do_cols):
     """One pass over the block S (b, Ns) = similarities of rows row0..row0+b-1.
@@ -177,10 +197,7 @@ def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows
                 for ch in range(kr):
                     j0 = ch * cols_per_chunk
                     j1 = ns if ch == kr - 1 else j0 + cols_per_chunk
-                    m = S[a, j0]
-                    for j in range(j0 + 1, j1):
-                        v = S[a, j]
-                        m = max(m, v)
+                    m = _segment_max(S, a, j0, j1)
                     bound = m if (ch == 0 or m < bound) else bound
             c = 0
             for j in range(ns):
