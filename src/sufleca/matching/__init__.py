@@ -11,10 +11,10 @@ Matching knows nothing of models or rendering: it takes descriptors and 3D point
 from __future__ import annotations
 
 from .clique import CliqueResult, max_clique
-from .consistency import FilterInfo, consensus_graph, filter_correspondences, gate, scale_mode
+from .consistency import FilterInfo, agreement, consensus_graph, filter_correspondences, gate, scale_mode
 from .matchers import Matches, match, mutual_knn, mutual_nn, nearest_neighbour
 from .view_selection import select_view, view_scores
 
-__all__ = ["CliqueResult", "FilterInfo", "Matches", "consensus_graph", "filter_correspondences", "gate",
+__all__ = ["CliqueResult", "FilterInfo", "Matches", "agreement", "consensus_graph", "filter_correspondences", "gate",
            "match", "max_clique", "mutual_knn", "mutual_nn", "nearest_neighbour", "scale_mode",
            "select_view", "view_scores"]
