@@ -15,6 +15,6 @@ from .consistency import FilterInfo, agreement, consensus_graph, filter_correspo
 from .matchers import Matches, match, mutual_knn, mutual_nn, nearest_neighbour
 from .view_selection import select_view, view_scores
 
-__all__ = ["CliqueResult", "FilterInfo", "Matches", "agreement", "consensus_graph", "filter_correspondences", "gate",
-           "match", "max_clique", "mutual_knn", "mutual_nn", "nearest_neighbour", "scale_mode",
-           "select_view", "view_scores"]
+__all__ = ["CliqueResult", "FilterInfo", "Matches", "agreement", "consensus_graph",
+           "filter_correspondences", "gate", "match", "max_clique", "mutual_knn", "mutual_nn",
+           "nearest_neighbour", "scale_mode", "select_view", "view_scores"]
