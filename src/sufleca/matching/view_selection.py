@@ -38,7 +38,8 @@ def view_scores(target_desc: np.ndarray, view_descs: np.ndarray | Sequence[np.nd
     t = as_descriptors("target_desc", target_desc)
     if isinstance(view_descs, np.ndarray):
         if view_descs.ndim != 3:
-            raise InputError(f"view_descs: expected (V,Nv,D) or a list of (Nv,D), got shape {view_descs.shape}")
+            raise InputError("view_descs: expected (V,Nv,D) or a list of (Nv,D), "
+                             f"got shape {view_descs.shape}")
         views = [view_descs[v] for v in range(view_descs.shape[0])]
     else:
         views = list(view_descs)
