@@ -17,7 +17,7 @@ model:
   noc_hidden: 64
   cnn_channels: [32, 64, 128, 192]
   cnn_blocks: [1, 2, 2, 1]
-epochs: 4
+epochs: 6
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 1.0e-3

@@ -338,3 +338,13 @@ def test_crop_cache_round_trip(data, tmp_path):
                            getattr(b, name).nan_to_num(7) if name == "noc" else getattr(b, name))
     crop_set_from_dataset(data[1], 64, 0.15, 1.0, 50, cache_dir=tmp_path, progress=False)
     assert len(list(tmp_path.glob("crops_*.pt"))) == 2  # other settings, other key
+
+
+@pytest.mark.slow
+def test_crop_workers_match_single_process(data):
+    from sufleca.train import crop_set_from_dataset
+    one = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, workers=1, progress=False)
+    two = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, workers=2, progress=False)
+    assert one.sources == two.sources
+    assert torch.equal(one.rgb, two.rgb) and torch.equal(one.inst, two.inst) and torch.equal(one.sym, two.sym)
+    assert torch.equal(one.noc.nan_to_num(7), two.noc.nan_to_num(7))

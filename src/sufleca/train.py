@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import random
 import sys
@@ -297,7 +298,10 @@ def _init_crop_worker(root: str, threads: int) -> None:
 
 def _crop_job(args: tuple[int, int, float, float, int]) -> list[dict[str, Any]]:
     i, input_size, margin, context, min_px = args
-    return frame_crops(_WORKER_DS[i], input_size, margin, context, min_px)
+    crops = frame_crops(_WORKER_DS[i], input_size, margin, context, min_px)
+    # numpy arrays travel by value through the pipe (torch tensors would travel as shared-memory
+    # file descriptors, one per tensor, and exhaust the descriptor limit)
+    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in c.items()} for c in crops]
 
 
 def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, context: float,
@@ -329,10 +333,11 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
             crops.extend(frame_crops(ds[i], input_size, margin, context, min_object_pixels))
             bar.update(1)
     else:
-        ctx = torch.multiprocessing.get_context("spawn")
+        ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(workers, initializer=_init_crop_worker, initargs=(str(root), 1)) as pool:
             for res in pool.imap(_crop_job, jobs, chunksize=4):
-                crops.extend(res)
+                crops.extend({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in c.items()}
+                             for c in res)
                 bar.update(1)
     bar.close()
     cs = _stack(crops, context, desc, min_object_pixels)
