@@ -68,14 +68,14 @@ def synthetic_correspondences(rng, n=256, outlier_ratio=0.9, aniso_max=1.3, nois
     return corr, inlier, s
 
 
-def _median_ms(fn, reps: int) -> float:
+def _times_ms(fn, reps: int) -> list[float]:
     fn()  # warm-up (numba cache load, BLAS threads)
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times
 
 
 def bench_per_instance(rng, reps: int) -> dict:
@@ -95,21 +95,27 @@ def bench_per_instance(rng, reps: int) -> dict:
     n_matches = len(match(target, source, q_cam, p_cad, mcfg))
     fcfg = FilterConfig()
     filt_inputs = [synthetic_correspondences(rng, outlier_ratio=r)[0] for r in (0.5, 0.7, 0.8, 0.9, 0.95)]
-    out = {
-        "render_select": _median_ms(lambda: select_view(target_sel, views), reps),
-        "match": _median_ms(lambda: match(target, source, q_cam, p_cad, mcfg), reps),
-        "filter": statistics.median(
-            _median_ms(lambda c=c: filter_correspondences(c, fcfg), max(3, reps // 5)) for c in filt_inputs),
+    target_sel_1024 = _unit(np.concatenate([views[3], views[3]]) + 0.05 * rng.standard_normal((1024, d)))
+    times = {
+        "render_select": _times_ms(lambda: select_view(target_sel, views), reps),
+        "render_select_1024_targets": _times_ms(lambda: select_view(target_sel_1024, views), reps),
+        "match": _times_ms(lambda: match(target, source, q_cam, p_cad, mcfg), reps),
+        # pooled over filter inputs at 50-95% outliers
+        "filter": [t for c in filt_inputs
+                   for t in _times_ms(lambda c=c: filter_correspondences(c, fcfg), max(3, reps // 5))],
     }
-    out["total"] = out["render_select"] + out["match"] + out["filter"]
+    out = {k: statistics.median(v) for k, v in times.items()}
+    out["total"] = out["render_select"] + out["match"] + out["filter"]  # 512 selection targets
     out["n_matches"] = n_matches
+    out["min"] = {k: min(v) for k, v in times.items()}
+    out["min"]["total"] = out["min"]["render_select"] + out["min"]["match"] + out["min"]["filter"]
     return out
 
 
 def bench_clique(rng, n_graphs: int, peer_time_limit: float) -> dict:
     import cliquematch
 
-    ratios, ratios_all, ours_ms, peer_ms = [], [], [], []
+    ratios, ratios_all, ours_ms, peer_ms, done_ours_ms, done_peer_ms = [], [], [], [], [], []
     peer_done = ours_exact = agree = 0
     for g in tqdm(range(n_graphs), desc="clique vs cliquematch"):
         ratio = 0.5 + 0.45 * g / max(1, n_graphs - 1)
@@ -127,6 +133,8 @@ def bench_clique(rng, n_graphs: int, peer_time_limit: float) -> dict:
         if graph.search_done:
             peer_done += 1
             ratios.append(ours.size / len(peer))
+            done_ours_ms.append(ours_ms[-1])
+            done_peer_ms.append(peer_ms[-1])
             reference = len(peer)
         else:
             full = max_clique(adj, budget=10**9)
@@ -141,6 +149,8 @@ def bench_clique(rng, n_graphs: int, peer_time_limit: float) -> dict:
         "max_ms": max(ours_ms),
         "exact_median_ms": statistics.median(peer_ms),
         "speedup_at_median": statistics.median(peer_ms) / statistics.median(ours_ms),
+        "median_ms_where_peer_finished": statistics.median(done_ours_ms) if done_ours_ms else None,
+        "exact_median_ms_where_peer_finished": statistics.median(done_peer_ms) if done_peer_ms else None,
         "exact_peer": f"cliquematch (get_max_clique, time_limit={peer_time_limit:g} s)",
         "n_graphs": n_graphs,
         "n_peer_finished": peer_done,
@@ -194,10 +204,12 @@ def main() -> int:
     }
     print(f"\nper instance (median ms; load average {load_before:.1f} -> {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} CPUs)")
-    print(f"  {'render_select':<16}{per['render_select']:8.2f}")
+    print(f"  {'render_select':<16}{per['render_select']:8.2f}   (512 target points; 1024: "
+          f"{per['render_select_1024_targets']:.2f})")
     print(f"  {'match':<16}{per['match']:8.2f}   ({per['n_matches']} correspondences)")
     print(f"  {'filter':<16}{per['filter']:8.2f}")
-    print(f"  {'total':<16}{per['total']:8.2f}   target <= 30")
+    print(f"  {'total':<16}{per['total']:8.2f}   target <= 30   (sum of the fastest runs: "
+          f"{per['min']['total']:.2f})")
     print(f"\nclique on {clique['n_graphs']} consensus graphs (beta 0.25, 256 corr., 50-95% outliers)")
     r = clique["size_ratio_vs_exact"]
     print(f"  size ratio vs exact peer  {'n/a' if r is None else f'{r:.4f}'} "
@@ -205,7 +217,10 @@ def main() -> int:
     print(f"  size ratio vs reference   {clique['size_ratio_vs_reference_all']:.4f} (all graphs)")
     print(f"  ours exact within budget  {clique['n_ours_exact_within_budget']}/{clique['n_graphs']}")
     print(f"  median ms ours / peer     {clique['median_ms']:.3f} / {clique['exact_median_ms']:.3f}"
-          f"  -> {clique['speedup_at_median']:.1f}x   target >= 5x")
+          f"  -> {clique['speedup_at_median']:.1f}x   target >= 5x (peer capped at its time limit)")
+    if clique["median_ms_where_peer_finished"] is not None:
+        a, b = clique["median_ms_where_peer_finished"], clique["exact_median_ms_where_peer_finished"]
+        print(f"  same, graphs peer finished {a:.3f} / {b:.3f}  -> {b / a:.1f}x")
     print("\ngated set (pooled over instances)")
     print(f"  {'outliers':>8} {'precision':>10} {'recall':>8} {'kept':>7} {'scale<10%':>10}")
     for row in inliers:
