@@ -31,6 +31,8 @@ def test_fps_edge_cases():
     assert fps(np.zeros((0, 3)), 5).shape == (0,)
     np.testing.assert_array_equal(fps(np.ones((3, 3)), 5), [0, 1, 2])
     idx = fps(np.ones((10, 3)), 4)  # all identical: still k distinct valid indices
-    assert len(idx) == 4 and idx.max() < 10
+    assert len(idx) == 4 and len(set(idx.tolist())) == 4 and idx.max() < 10
+    two = fps(np.concatenate([np.zeros((6, 3)), np.ones((6, 3))]), 5, start_idx=0)
+    assert len(set(two.tolist())) == 5 and two[0] == 0 and two[1] >= 6  # the far cluster comes second
     with pytest.raises(InputError):
         fps(np.ones(5), 2)

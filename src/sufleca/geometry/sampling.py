@@ -13,7 +13,7 @@ def fps(points: np.ndarray, k: int, seed: int = 0, start_idx: int | None = None)
     """Indices (min(k, N),) int64 of ``k`` farthest-point samples of ``points`` (N,D), D >= 1.
 
     The first sample is ``start_idx`` when given, else drawn from ``np.random.default_rng(seed)``;
-    the same input and seed give the same indices. ``N <= k`` returns ``arange(N)``.
+    the same input and seed give the same indices, always distinct. ``N <= k`` returns ``arange(N)``.
     """
     pts = np.asarray(points)
     if pts.ndim != 2:
@@ -32,5 +32,12 @@ def fps(points: np.ndarray, k: int, seed: int = 0, start_idx: int | None = None)
     elif not 0 <= start_idx < n:
         raise InputError(f"fps: start_idx {start_idx} outside [0, {n})")
     x = torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
-    idx = torch_quickfps.sample_idx(x, int(k), start_idx=int(start_idx))
-    return idx.numpy().astype(np.int64)
+    idx = torch_quickfps.sample_idx(x, int(k), start_idx=int(start_idx)).numpy().astype(np.int64)
+    # Coincident points make the sampler repeat indices once every remaining point is at distance
+    # 0: keep the first occurrences and fill up with the unused indices in order (all equivalent).
+    _, first = np.unique(idx, return_index=True)
+    if len(first) < k:
+        kept = idx[np.sort(first)]
+        unused = np.setdiff1d(np.arange(n, dtype=np.int64), kept, assume_unique=True)
+        idx = np.concatenate([kept, unused[: k - len(kept)]])
+    return idx
