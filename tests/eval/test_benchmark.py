@@ -270,6 +270,7 @@ def test_bench_synthetic_cli_with_an_injected_aligner(tmp_path, monkeypatch, cap
     assert "Accuracy" in text and "Ablation" in text and "| full" in text
     summary = json.loads((res / "synthetic_val.json").read_text())
     assert list(summary["variants"]) == ["full", "nn"] and summary["n_instances"] == 4
+    assert summary["model"] == "m.pt"
     assert summary["variants"]["nn"]["inst_acc"] == 100.0
     assert (out / "accuracy_vs_threshold.png").is_file()
 
@@ -293,5 +294,6 @@ def test_real_aligner_through_the_factory(ds, tmp_path):
     full, mk = summary["variants"]["full"], summary["variants"]["mutual_knn"]
     assert full["status_counts"] == {"insufficient_observation": 6} and full["inst_acc"] == 0.0
     assert full["config_hash"] and full["config_hash"] != mk["config_hash"]
+    assert full["weights_hash"] and full["weights_hash"] == mk["weights_hash"] and summary["model"] == "default"
     recs = read_export(tmp_path / "out" / "exports" / "full.jsonl")
     assert {r["config_hash"] for r in recs} == {full["config_hash"]}

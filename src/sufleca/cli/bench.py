@@ -48,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     factory = make_aligner_factory(args.model, device=args.device,
                                    pool_cache=args.pool_cache or out / "pools", seed=args.seed)
     summary = run_benchmark(dataset, out, args.variant, limit=args.limit, aligner_factory=factory,
-                            on_stale=args.on_stale, results_dir=args.results, progress=not args.no_progress)
+                            on_stale=args.on_stale, results_dir=args.results, progress=not args.no_progress,
+                            model_label=args.model or "default")
     print(benchmark_report(summary))
     split = summary["split"]
     print(f"wrote {out / f'synthetic_{split}.json'} and {out / 'accuracy_vs_threshold.png'}"

@@ -381,10 +381,12 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
                   limit: int | None = None, aligner_factory: AlignerFactory | None = None,
                   accuracy: AccuracyConfig | None = None, on_stale: str = "rebuild",
                   results_dir: str | Path | None = None, progress: bool = True,
-                  plot: bool = True) -> dict[str, Any]:
+                  plot: bool = True, model_label: str = "default") -> dict[str, Any]:
     """Export and score every variant on ``dataset`` (a ``data.dataset.FrameDataset``).
 
-    Writes into ``out_dir``: ``exports/<variant>.jsonl``, ``synthetic_<split>.json`` (the summary,
+    ``model_label`` names the feature model under test in the summary (each variant also records
+    its aligner's ``weights_hash`` when the aligner exposes ``model.weights_hash``). Writes into
+    ``out_dir``: ``exports/<variant>.jsonl``, ``synthetic_<split>.json`` (the summary,
     also copied into ``results_dir`` when given), ``instances_<variant>.json`` (per-instance errors)
     and ``accuracy_vs_threshold.png``. Returns the summary: ``{"variants": {name: {cat_acc,
     inst_acc, per_category, median_errors, per_instance_ms, ...}}, "n_instances", "split", "seed",
@@ -403,7 +405,7 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
     split = str(dataset.info.get("split", "unknown"))
     summary: dict[str, Any] = {"variants": {}, "n_instances": len(gt), "split": split,
                                "seed": dataset.info.get("seed"), "n_frames": len({g.frame_id for g in gt}),
-                               "dataset": dataset_fingerprint(dataset), "limit": limit,
+                               "dataset": dataset_fingerprint(dataset), "limit": limit, "model": model_label,
                                "accuracy_config": acc.to_dict()}
     for v in chosen:
         aligner = factory(v)
@@ -412,8 +414,9 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
         scored = score_variant(gt, recs, acc)
         instances = scored.pop("instances")
         _write_json(out / f"instances_{v.name}.json", {"variant": v.name, "instances": instances})
+        weights = getattr(getattr(aligner, "model", None), "weights_hash", None)
         summary["variants"][v.name] = {"description": v.description, "config": dict(v.config),
-                                       "features": v.features, **scored}
+                                       "features": v.features, "weights_hash": weights, **scored}
     summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     name = f"synthetic_{split}.json"
     _write_json(out / name, summary)

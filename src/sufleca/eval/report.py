@@ -100,7 +100,8 @@ def benchmark_report(summary: Mapping[str, Any]) -> str:
     """All the benchmark tables of a ``run_benchmark`` summary, with headings."""
     v = summary["variants"]
     head = (f"synthetic benchmark, split {summary.get('split')!r}, seed {summary.get('seed')}, "
-            f"{summary.get('n_instances')} instances in {summary.get('n_frames')} frames")
+            f"{summary.get('n_instances')} instances in {summary.get('n_frames')} frames, "
+            f"model {summary.get('model', 'default')!r}")
     parts = [head, "", "Accuracy (%, 20 cm / 20 deg / 20 %):", accuracy_table(v), "",
              "Median errors (failures count as infinite):", median_error_table(v), "",
              "Median per-instance time by stage (ms, aligned instances):", timing_table(v), "",
