@@ -17,10 +17,12 @@ from ..errors import SuflecaError
 COMMAND_MODULES = ("demo", "align", "pool", "data", "train", "eval", "bench", "index", "retrieve")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or with ``only`` one command's (so ``sufleca align`` does not import the
+    evaluation or training stacks just to parse its arguments)."""
     parser = argparse.ArgumentParser(prog="sufleca", description="9D CAD-to-image alignment (SUFLECA).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    for name in COMMAND_MODULES if only is None else (only,):
         try:
             module = importlib.import_module(f"{__name__}.{name}")
         except ModuleNotFoundError as exc:
@@ -32,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv[0] if argv and argv[0] in COMMAND_MODULES else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
