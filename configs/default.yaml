@@ -17,12 +17,12 @@ model:
   noc_hidden: 64
   cnn_channels: [32, 64, 128, 192]
   cnn_blocks: [1, 2, 2, 1]
-epochs: 6
+epochs: 8
 batch_size: 32
 lr_start: 1.0e-6
-lr_peak: 1.0e-3
+lr_peak: 2.0e-3
 lr_end: 1.0e-6
-warmup_epochs: 0.25
+warmup_epochs: 0.5
 weight_decay: 3.0e-5
 noc_lambda: 0.33
 crop_margin: 0.15
