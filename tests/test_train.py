@@ -4,6 +4,7 @@ The data are synthetic frames with a known answer: discs whose colour encodes th
 the on-disk format and read back through ``FrameDataset``.
 """
 
+import itertools
 import socket
 
 import numpy as np
@@ -226,16 +227,29 @@ def _run_until(cfg, step, out):
     return out / "checkpoint.pt"
 
 
-def test_lr_follows_schedule_during_training(data, tmp_path):
+def test_lr_follows_schedule_during_training(data, tmp_path, monkeypatch):
+    """The learning rate each optimiser step used: lr_start at step 0, lr_peak at the end of the
+    warm-up, lr_end at the last step."""
+    used = []
+    orig = torch.optim.AdamW.step
+
+    def record(self, *a, **k):
+        used.append(self.param_groups[0]["lr"])
+        return orig(self, *a, **k)
+    monkeypatch.setattr(torch.optim.AdamW, "step", record)
     cfg = _cfg(data, epochs=2, val_data=None)
     res = train(cfg, out_dir=tmp_path, progress=False)
-    ck = _state(res.checkpoint)
     total = res.step
     warm = round(0.5 * total / 2)
-    # after the last step the scheduler sits at step `total`; the LR used by the last step is lr_at(total-1)
-    assert ck["scheduler"]["last_epoch"] == total
-    assert lr_at(total - 1, total, warm, 1e-4, 1e-2, 1e-4) == pytest.approx(1e-4)
-    assert lr_at(warm, total, warm, 1e-4, 1e-2, 1e-4) == pytest.approx(1e-2)
+    assert len(used) == total
+    assert used[0] == pytest.approx(1e-4)
+    assert used[warm] == pytest.approx(1e-2)
+    assert used[total - 1] == pytest.approx(1e-4)
+    assert all(x < y for x, y in itertools.pairwise(used))  # rising warm-up
+    assert all(x >= y for x, y in zip(used[warm:-1], used[warm + 1:]))  # cosine decay
+    for s in (1, warm + 1, total - 2):
+        assert used[s] == pytest.approx(lr_at(s, total, warm, 1e-4, 1e-2, 1e-4))
+    assert _state(res.checkpoint)["scheduler"]["last_epoch"] == total
 
 
 def test_evaluate_noc_known_answer():

@@ -109,7 +109,7 @@ def test_loss_no_annotated_pixels_is_zero_with_graph():
     logits = torch.randn(1, 12, 2, 2, requires_grad=True)
     L = noc_loss(logits, torch.full((1, 3, 2, 2), float("nan")), torch.zeros(1, 2, 2, dtype=torch.long),
                  torch.ones(1, 1, dtype=torch.long), m)
-    assert L.n_pixels == 0 and float(L.total) == 0
+    assert L.n_pixels == 0 and float(L.total.detach()) == 0
     L.total.backward()  # still differentiable (DDP needs every parameter in the graph)
 
 
