@@ -245,8 +245,8 @@ def test_lr_follows_schedule_during_training(data, tmp_path, monkeypatch):
     assert used[0] == pytest.approx(1e-4)
     assert used[warm] == pytest.approx(1e-2)
     assert used[total - 1] == pytest.approx(1e-4)
-    assert all(x < y for x, y in itertools.pairwise(used))  # rising warm-up
-    assert all(x >= y for x, y in zip(used[warm:-1], used[warm + 1:]))  # cosine decay
+    assert all(x < y for x, y in itertools.pairwise(used[:warm + 1]))  # rising warm-up
+    assert all(x >= y for x, y in itertools.pairwise(used[warm:]))  # cosine decay
     for s in (1, warm + 1, total - 2):
         assert used[s] == pytest.approx(lr_at(s, total, warm, 1e-4, 1e-2, 1e-4))
     assert _state(res.checkpoint)["scheduler"]["last_epoch"] == total
