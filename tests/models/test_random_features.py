@@ -72,10 +72,11 @@ def test_bad_parameters_and_registry():
 
 
 def test_registry_defers_other_names_to_feature_model(monkeypatch):
-    import sys
 
     import sufleca.models.feature_model as fm
 
+    with pytest.raises(InputError, match="no trained weights"):
+        load_featurizer("small")  # a variant name without weights is refused, never random
     seen = {}
 
     def fake_load_model(spec, device):
@@ -85,6 +86,4 @@ def test_registry_defers_other_names_to_feature_model(monkeypatch):
     monkeypatch.setattr(fm, "load_model", fake_load_model)
     assert load_featurizer("some/model.pt", device="cpu").seed == 9
     assert seen["args"] == ("some/model.pt", "cpu")
-    monkeypatch.setitem(sys.modules, "sufleca.models.feature_model", None)  # as if the module were absent
-    with pytest.raises(InputError, match="not available in this build"):
-        load_featurizer(None)
+

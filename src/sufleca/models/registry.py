@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import torch
 
-from ..errors import InputError
 from .base import DenseFeaturizer
 from .random_features import RandomProjectionFeaturizer
 
@@ -18,10 +17,6 @@ def load_featurizer(spec: str | None = None, device: str | torch.device = "cpu")
     """The featuriser named by ``spec`` (see the module docstring), on ``device``."""
     if spec == "random":
         return RandomProjectionFeaturizer(device=device)
-    try:
-        from .feature_model import load_model
-    except ModuleNotFoundError as exc:
-        if exc.name == f"{__package__}.feature_model":
-            raise InputError(f"model {spec!r}: feature models are not available in this build") from None
-        raise
+    from .feature_model import load_model  # imported here: it pulls in the encoders (transformers)
+
     return load_model(spec, device)
