@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from sufleca.config import AlignerConfig, MatcherConfig, RansacConfig
@@ -32,11 +34,11 @@ def test_nested_unknown_key_fails():
 
 @pytest.mark.parametrize("bad", [{"method": "knn"}, {"k": 0}, {"nn_min_cosine": 2.0}])
 def test_invalid_values(bad):
-    with pytest.raises(ConfigError, match=list(bad)[0]):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
         MatcherConfig.from_dict(bad)
 
 
 def test_frozen():
     cfg = RansacConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.seed = 3  # type: ignore[misc]

@@ -22,7 +22,7 @@ def test_demo_runs_and_writes_its_files(tmp_path):
     if not default_model_shipped():
         pytest.skip("the default model (src/sufleca/assets/default_model.pt) is not in this build")
     res = subprocess.run([sys.executable, "-m", "sufleca", "demo", "--out", str(tmp_path / "demo")],
-                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path, check=False)
     assert res.returncode == 0, res.stderr
     assert "objects correct at 20 cm / 20° / 20%" in res.stdout
     data = json.loads((tmp_path / "demo" / "result.json").read_text())

@@ -52,12 +52,12 @@ def aligner_factory(tmp_path_factory):
 
 
 def _obs(scene):
-    mesh, cam, T, out = scene
+    _, cam, _, out = scene
     return Observation(out.rgb, out.depth, out.instance == 1, cam)
 
 
 def test_recovers_known_pose(scene, aligner_factory):
-    mesh, cam, T, out = scene
+    mesh, _, T, out = scene
     assert (out.instance == 1).sum() > 5000
     res = aligner_factory().align(_obs(scene), mesh)
     assert res.status == "ok", res.message
@@ -85,7 +85,7 @@ def test_config_switches_matcher_and_filter(scene, aligner_factory, method):
 
 
 def test_insufficient_observation_is_a_status(scene, aligner_factory):
-    mesh, cam, T, out = scene
+    mesh, cam, _, out = scene
     mask = np.zeros_like(out.instance, dtype=bool)
     ys, xs = np.nonzero(out.instance == 1)
     mask[ys[:100], xs[:100]] = True
@@ -96,7 +96,7 @@ def test_insufficient_observation_is_a_status(scene, aligner_factory):
 
 
 def test_align_many_image_mode(scene, aligner_factory):
-    mesh, cam, T, out = scene
+    mesh, cam, _, out = scene
     al = aligner_factory(pool={"crop_margin": None})
     res = al.align_many(out.rgb, out.depth, cam, [out.instance == 1, out.instance == 1], [mesh, mesh])
     assert len(res) == 2 and all(r.status in ("ok", "too_few_matches", "ransac_failed") for r in res)

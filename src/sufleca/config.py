@@ -14,11 +14,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any, Mapping, TypeVar
+from collections.abc import Mapping
+from typing import Any
+
+from typing_extensions import Self
 
 from .errors import ConfigError
-
-T = TypeVar("T", bound="ConfigBase")
 
 
 def _check(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
@@ -31,7 +32,7 @@ class ConfigBase:
     """Base for all configs: ``from_dict`` / ``to_dict`` / ``config_hash``."""
 
     @classmethod
-    def from_dict(cls: type[T], data: Mapping[str, Any] | None = None, **overrides: Any) -> T:
+    def from_dict(cls, data: Mapping[str, Any] | None = None, **overrides: Any) -> Self:
         """Build from a mapping; unknown keys raise ``ConfigError`` naming the valid ones."""
         merged: dict[str, Any] = dict(data or {})
         merged.update(overrides)
@@ -75,7 +76,7 @@ class ConfigBase:
         blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
-    def replace(self: T, **changes: Any) -> T:
+    def replace(self, **changes: Any) -> Self:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 

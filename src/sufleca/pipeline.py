@@ -15,8 +15,9 @@ robust fit's settings, and ``model`` picks the features.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -156,7 +157,7 @@ class Aligner:
         # 1. lift masked depth and clean it
         lifted = lift_and_clean(obs.depth, obs.mask, obs.camera, cfg.lift)
         diag["n_mask_pixels"] = int(lifted.n_mask_pixels)
-        diag["n_points"] = int(len(lifted.X_cam))
+        diag["n_points"] = len(lifted.X_cam)
         if lifted.status is not None:
             timer.lap("featurize")
             return self._fail(lifted.status, f"{lifted.n_mask_pixels} mask pixels, {len(lifted.X_cam)} "

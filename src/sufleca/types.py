@@ -65,17 +65,17 @@ class Camera:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     @classmethod
-    def from_K(cls, K: Any, width: int, height: int) -> "Camera":
+    def from_K(cls, K: Any, width: int, height: int) -> Camera:
         K = _as_array("K", K, (3, 3))
         return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
 
     @classmethod
-    def from_fov(cls, fov_y_deg: float, width: int, height: int) -> "Camera":
+    def from_fov(cls, fov_y_deg: float, width: int, height: int) -> Camera:
         """Square pixels, principal point at the image centre, vertical field of view in degrees."""
         f = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2)
         return cls(f, f, (width - 1) / 2, (height - 1) / 2, width, height)
 
-    def resized(self, width: int, height: int) -> "Camera":
+    def resized(self, width: int, height: int) -> Camera:
         """The same camera for the image resized to ``width`` x ``height`` (per-axis scale).
 
         Pixel centres map as ``u' = (u + 0.5) * width / self.width - 0.5``.
@@ -114,11 +114,11 @@ class Transform9D:
         object.__setattr__(self, "s", s)
 
     @classmethod
-    def identity(cls) -> "Transform9D":
+    def identity(cls) -> Transform9D:
         return cls(np.eye(3), np.zeros(3), np.ones(3))
 
     @classmethod
-    def rigid(cls, R: Any, t: Any) -> "Transform9D":
+    def rigid(cls, R: Any, t: Any) -> Transform9D:
         return cls(np.asarray(R, float), np.asarray(t, float), np.ones(3))
 
     def apply(self, X: np.ndarray) -> np.ndarray:
@@ -192,13 +192,13 @@ class Correspondences:
     def __len__(self) -> int:
         return int(self.q_cam.shape[0])
 
-    def subset(self, keep: np.ndarray) -> "Correspondences":
+    def subset(self, keep: np.ndarray) -> Correspondences:
         """The correspondences selected by an index or boolean array."""
         return Correspondences(self.q_cam[keep], self.p_cad[keep], self.weights[keep],
                                self.target_idx[keep], self.source_idx[keep])
 
     @classmethod
-    def empty(cls) -> "Correspondences":
+    def empty(cls) -> Correspondences:
         z3 = np.zeros((0, 3))
         zi = np.zeros(0, dtype=np.int64)
         return cls(z3, z3.copy(), np.zeros(0), zi, zi.copy())

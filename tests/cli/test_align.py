@@ -17,7 +17,7 @@ from sufleca.types import Camera, Transform9D
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "sufleca", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sufleca", *map(str, args)], capture_output=True, text=True, check=False,
                           cwd=cwd, timeout=300)
 
 
