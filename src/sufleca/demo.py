@@ -64,6 +64,12 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
     for mesh in cads:
         aligner.pool_for(mesh)
     t_pools = time.perf_counter() - t1
+    # One untimed alignment first: on a fresh install it compiles the numba kernels (tens of
+    # seconds once; cached afterwards), which is not alignment time.
+    t2 = time.perf_counter()
+    if objs:
+        aligner.align_many(frame.rgb, frame.depth, frame.camera, [frame.masks == objs[0].instance_id], cads[:1])
+    t_warm = time.perf_counter() - t2
     results = aligner.align_many(frame.rgb, frame.depth, frame.camera,
                                  [frame.masks == o.instance_id for o in objs], cads)
     acc = AccuracyConfig()
@@ -82,13 +88,13 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
         "thresholds": {"translation_m": acc.max_translation_m, "rotation_deg": acc.max_rotation_deg,
                        "scale_pct": acc.max_scale_pct},
         "n_objects": len(objs), "n_correct": int(correct.sum()),
-        "scene_s": t_scene, "pool_s": t_pools, "objects": rows,
+        "scene_s": t_scene, "pool_s": t_pools, "warmup_s": t_warm, "objects": rows,
     }
     labels = [f"{i}:{o.category}" for i, o in enumerate(objs)]
     write_alignment_outputs(out, frame.rgb, frame.camera, results, cads, labels, payload)
     echo(format_table(rows))
     echo(f"{int(correct.sum())}/{len(objs)} objects correct at 20 cm / 20° / 20%  "
-         f"(scene {t_scene:.1f} s, render pools {t_pools:.1f} s)")
+         f"(scene {t_scene:.1f} s, render pools {t_pools:.1f} s, warm-up {t_warm:.1f} s)")
     echo(f"wrote {out / 'result.json'}, {out / 'overlay.png'}, {out / 'scene.glb'}")
     return payload
 
