@@ -134,7 +134,7 @@ def plot_accuracy_curves(curves: Mapping[str, Mapping[str, Mapping[str, Sequence
         ax.grid(alpha=0.3)
         ax.set_ylim(0, 100)
     axes[0].set_ylabel("category-averaged accuracy (%)" if which == "cat_acc" else "instance accuracy (%)")
-    axes[-1].legend(fontsize=8, loc="lower right")
+    axes[-1].legend(fontsize=8, loc="best")
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
