@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from ..errors import InputError
 from ..types import Transform9D
+from .arrays import point_pairs
 
 # Floor on the residual variance σ² (m²): an exact fit (all residuals 0) would give σ² = 0 and an
 # infinite score; with the floor it gets the score of a fit with 1 µm RMS noise per coordinate.
@@ -33,14 +33,7 @@ def fit_score(p_cad: np.ndarray, q_cam: np.ndarray, T: Transform9D) -> float:
     or a zero coordinate of every p making a scale unobservable). Higher is better: more inliers and
     a wider spread raise it, larger residuals lower it. Raises InputError on bad shapes or NaN/inf.
     """
-    p = np.asarray(p_cad, dtype=np.float64)
-    q = np.asarray(q_cam, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise InputError(f"p_cad: expected shape Mx3, got {p.shape}")
-    if q.shape != p.shape:
-        raise InputError(f"q_cam: expected shape {p.shape} like p_cad, got {q.shape}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
-        raise InputError("p_cad/q_cam: contain NaN or inf")
+    p, q = point_pairs(p_cad, q_cam, "p_cad", "q_cam")
     M = p.shape[0]
     if M <= 3:
         return -math.inf

@@ -22,6 +22,7 @@ from numba import njit
 
 from ..config import FilterConfig
 from ..errors import InputError
+from ..geometry.arrays import point_pairs
 from ..types import Correspondences
 from .clique import _max_clique, check_adjacency
 
@@ -49,15 +50,7 @@ class FilterInfo:
 
 
 def _as_pairs(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    qa = np.asarray(q, dtype=np.float64)
-    pa = np.asarray(p, dtype=np.float64)
-    if qa.ndim != 2 or qa.shape[1] != 3:
-        raise InputError(f"q: expected (N,3) points, got shape {qa.shape}")
-    if pa.shape != qa.shape:
-        raise InputError(f"p: expected shape {qa.shape} to match q, got {pa.shape}")
-    if not (np.all(np.isfinite(qa)) and np.all(np.isfinite(pa))):
-        raise InputError("q/p: contain NaN or inf")
-    return qa, pa
+    return point_pairs(q, p, "q", "p")
 
 
 @njit(cache=True)

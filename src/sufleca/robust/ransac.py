@@ -48,6 +48,7 @@ import numpy as np
 
 from ..config import RansacConfig
 from ..errors import InputError
+from ..geometry.arrays import point_pairs
 from ..geometry.procrustes import fit_anisotropic_samples, refit_anisotropic
 from ..types import Transform9D
 
@@ -278,14 +279,7 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
     hypothesis rejected, or a best hypothesis with fewer than ``cfg.sample_size`` inliers give the
     status "ransac_failed" (no exception). Bad shapes, NaN/inf or negative weights raise InputError.
     """
-    q = np.ascontiguousarray(q_cam, dtype=np.float64)
-    p = np.ascontiguousarray(p_cad, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3:
-        raise InputError(f"q_cam: expected shape Nx3, got {q.shape}")
-    if p.shape != q.shape:
-        raise InputError(f"p_cad: expected shape {q.shape} like q_cam, got {p.shape}")
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))):
-        raise InputError("q_cam/p_cad: contain NaN or inf")
+    q, p = point_pairs(q_cam, p_cad, "q_cam", "p_cad")
     N = q.shape[0]
     w = None
     if weights is not None:
