@@ -91,3 +91,20 @@ def test_invalid_input_exit_2_one_line(inputs, tmp_path, case):
     assert "Traceback" not in res.stderr
     lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], res.stderr
+
+
+def test_align_with_index_retrieves_then_aligns(inputs, tmp_path):
+    lib = tmp_path / "lib" / "chair"
+    lib.mkdir(parents=True)
+    save_mesh(make_object("chair", 5).mesh, lib / "a.ply")
+    save_mesh(make_object("chair", 6).mesh, lib / "b.ply")
+    built = run_cli("index", "build", tmp_path / "lib", "--out", tmp_path / "index", "--model", "random")
+    assert built.returncode == 0, built.stderr
+    res = run_cli("align", *base_args(inputs, **{"--cad": None}), "--index", tmp_path / "index",
+                  "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert {h["cad_id"] for h in data["retrieval"]} == {"chair/a", "chair/b"}
+    assert data["cad"] == data["retrieval"][0]["mesh_path"]
+    missing = run_cli("align", *base_args(inputs, **{"--cad": None}), "--out", tmp_path / "o2")
+    assert missing.returncode == 2 and "--index" in missing.stderr
