@@ -53,6 +53,18 @@ def _as_pairs(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return point_pairs(q, p, "q", "p")
 
 
+@njit(cache=True, inline="always")
+def _pair_sq_dists(q, p, i, j):
+    """(‖q_i−q_j‖², ‖p_i−p_j‖²)."""
+    a0 = q[i, 0] - q[j, 0]
+    a1 = q[i, 1] - q[j, 1]
+    a2 = q[i, 2] - q[j, 2]
+    b0 = p[i, 0] - p[j, 0]
+    b1 = p[i, 1] - p[j, 1]
+    b2 = p[i, 2] - p[j, 2]
+    return a0 * a0 + a1 * a1 + a2 * a2, b0 * b0 + b1 * b1 + b2 * b2
+
+
 @njit(cache=True)
 def _pair_psi(q, p):
     """ψ_ij = ½ log(‖q_i−q_j‖² / ‖p_i−p_j‖²) (K,) over pairs i < j with both distances > 0."""
@@ -61,14 +73,7 @@ def _pair_psi(q, p):
     k = 0
     for i in range(n):
         for j in range(i + 1, n):
-            a0 = q[i, 0] - q[j, 0]
-            a1 = q[i, 1] - q[j, 1]
-            a2 = q[i, 2] - q[j, 2]
-            b0 = p[i, 0] - p[j, 0]
-            b1 = p[i, 1] - p[j, 1]
-            b2 = p[i, 2] - p[j, 2]
-            dq = a0 * a0 + a1 * a1 + a2 * a2
-            dp = b0 * b0 + b1 * b1 + b2 * b2
+            dq, dp = _pair_sq_dists(q, p, i, j)
             if dq > 0.0 and dp > 0.0:
                 psi[k] = 0.5 * np.log(dq / dp)
                 k += 1
@@ -108,14 +113,9 @@ def _graph_from(q, p, s2, beta):
     adj = np.zeros((n, n), dtype=np.bool_)
     for i in range(n):
         for j in range(i + 1, n):
-            a0 = q[i, 0] - q[j, 0]
-            a1 = q[i, 1] - q[j, 1]
-            a2 = q[i, 2] - q[j, 2]
-            b0 = p[i, 0] - p[j, 0]
-            b1 = p[i, 1] - p[j, 1]
-            b2 = p[i, 2] - p[j, 2]
-            pred = s2 * (b0 * b0 + b1 * b1 + b2 * b2)
-            if abs(a0 * a0 + a1 * a1 + a2 * a2 - pred) < beta * pred:
+            dq, dp = _pair_sq_dists(q, p, i, j)
+            pred = s2 * dp
+            if abs(dq - pred) < beta * pred:
                 adj[i, j] = True
     for i in range(n):
         for j in range(i + 1, n):
