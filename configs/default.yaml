@@ -5,6 +5,11 @@
 # Paths are relative to the working directory (the repository root). The small CNN trains from
 # scratch, end to end; the learning rate is higher than METHOD §2's 1.1e-4 (which is for a frozen
 # pretrained encoder with only the DPT head trained): a from-scratch CNN needs ~1e-3 with AdamW.
+# Curriculum (see notes/README): the room crops are mixed with 16,000 object-centric renders
+# (data.objects, generated and cached by the train command), and the loss first treats every
+# object as 4-fold, then 2-fold symmetric about up (NOCs up to a quarter / half turn, learnt in a
+# few hundred steps) before the labelled symmetries. BatchNorm and a NOC head on the raw DPT
+# features learn faster from scratch than GroupNorm and unit descriptors.
 train_data: ../datasets/train
 val_data: ../datasets/val
 out_dir: runs/default
@@ -17,12 +22,16 @@ model:
   noc_hidden: 64
   cnn_channels: [32, 64, 128, 192]
   cnn_blocks: [1, 2, 2, 1]
-epochs: 8
+  norm: batch
+  noc_input: features
+object_renders: 16000
+symmetry_curriculum: [[0.25, 4], [0.45, 2]]
+epochs: 9
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 2.0e-3
 lr_end: 1.0e-6
-warmup_epochs: 0.5
+warmup_epochs: 0.3
 weight_decay: 3.0e-5
 noc_lambda: 0.33
 crop_margin: 0.15

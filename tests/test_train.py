@@ -13,7 +13,7 @@ import torch
 import torch.multiprocessing as mp
 
 from sufleca.data.dataset import Frame, ObjectAnnotation, write_frame, write_info
-from sufleca.errors import ConfigError
+from sufleca.errors import ConfigError, InputError
 from sufleca.models.base import crop_padded, images_to_tensor, square_crop_box
 from sufleca.models.feature_model import FeatureModelConfig, read_model_file
 from sufleca.train import (
@@ -362,3 +362,52 @@ def test_crop_workers_match_single_process(data):
     assert one.sources == two.sources
     assert torch.equal(one.rgb, two.rgb) and torch.equal(one.inst, two.inst) and torch.equal(one.sym, two.sym)
     assert torch.equal(one.noc.nan_to_num(7), two.noc.nan_to_num(7))
+
+
+def _same_crops(a, b):
+    assert a.sources == b.sources and a.context == b.context
+    assert torch.equal(a.rgb, b.rgb) and torch.equal(a.inst, b.inst) and torch.equal(a.sym, b.sym)
+    assert torch.equal(a.noc.nan_to_num(7), b.noc.nan_to_num(7))
+
+
+def test_object_crops_are_chunk_deterministic_cached_and_concatenate(data, tmp_path):
+    from sufleca.data.objects import ObjectRenderConfig
+    from sufleca.train import OBJECT_CHUNK, concat_crop_sets, crop_set_from_dataset, object_crop_set
+
+    cfg = ObjectRenderConfig(size=64, min_object_pixels=60)
+    a = object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg, 64, 0.15, 1.2, 60, cache_dir=tmp_path, progress=False)
+    assert len(a) == OBJECT_CHUNK + 3 and a.rgb.shape[1:] == (3, 77, 77)
+    # every crop is about its one object (local index 0) with annotated pixels, with the object's symmetry
+    assert all(bool((a.inst[i] == 0).any()) for i in range(len(a)))
+    assert set(a.sym[:, 0].tolist()) <= {1, 2, 4, 36} and (a.sym[:, 1:] == 1).all()
+    # the first chunk does not depend on how many renders follow it
+    b = object_crop_set(OBJECT_CHUNK, 0, "train", cfg, 64, 0.15, 1.2, 60, progress=False)
+    assert torch.equal(a.rgb[:OBJECT_CHUNK], b.rgb) and torch.equal(a.inst[:OBJECT_CHUNK], b.inst)
+    assert len(list(tmp_path.glob("objects_*.pt"))) == 1
+    _same_crops(a, object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg, 64, 0.15, 1.2, 60, cache_dir=tmp_path,
+                                   progress=False))
+    rooms = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, progress=False)
+    both = concat_crop_sets(rooms, a)
+    assert len(both) == len(rooms) + len(a) and both.sources[len(rooms):] == a.sources
+    with pytest.raises(InputError, match="crop sets differ"):
+        concat_crop_sets(rooms, object_crop_set(4, 0, "train", cfg, 64, 0.15, 1.0, 60, progress=False))
+
+
+def test_symmetry_curriculum_floor_and_validation(data):
+    from sufleca.train import symmetry_floor
+
+    cur = ((0.25, 4), (0.5, 2))
+    assert [symmetry_floor(cur, s, 100) for s in (0, 24, 25, 49, 50, 99)] == [4, 4, 2, 2, 1, 1]
+    assert symmetry_floor((), 0, 100) == 1
+    with pytest.raises(ConfigError, match="symmetry_curriculum"):
+        _cfg(data, symmetry_curriculum=((0.5, 2), (0.25, 4)))
+    with pytest.raises(ConfigError, match="symmetry_curriculum"):
+        _cfg(data, symmetry_curriculum=((1.5, 2),))
+
+
+def test_curriculum_changes_the_loss_of_asymmetric_objects(data, tmp_path):
+    # with a 4-fold floor the NONE-labelled discs get the minimum over quarter turns: a lower loss
+    plain = train(_cfg(data, epochs=1, max_steps=3, seed=3), out_dir=tmp_path / "a", progress=False)
+    eased = train(_cfg(data, epochs=1, max_steps=3, seed=3, symmetry_curriculum=((1.0, 4),)),
+                  out_dir=tmp_path / "b", progress=False)
+    assert eased.history[-1]["loss"] < plain.history[-1]["loss"]

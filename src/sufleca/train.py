@@ -41,6 +41,7 @@ from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
 from .config import ConfigBase, _check
+from .data.objects import ObjectRenderConfig
 from .errors import ConfigError, InputError
 from .models.base import crop_padded, images_to_tensor, square_crop_box
 from .models.encoders import TORCH_LOAD_ERRORS
@@ -88,6 +89,11 @@ class TrainConfig(ConfigBase):
     checkpoint_every: int = 200  # steps between checkpoints (and at each epoch end)
     data_workers: int = 1  # processes reading frames and cutting crops
     cache_dir: str | None = None  # crop cache folder; None = <out_dir>/cache
+    object_renders: int = 0  # object-centric renders added to the training crops (data.objects)
+    # (fraction of the steps, k): until that fraction every instance is treated as at least k-fold
+    # symmetric about up (an easier target first: NOCs up to a quarter / half turn), then as labelled
+    symmetry_curriculum: tuple[tuple[float, int], ...] = ()
+    object_render: ObjectRenderConfig = dataclasses.field(default_factory=ObjectRenderConfig)
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -105,6 +111,10 @@ class TrainConfig(ConfigBase):
         _check(self.data_workers >= 1, n, "data_workers", self.data_workers, "must be >= 1")
         _check(self.loss_size is None or self.loss_size >= 4, n, "loss_size", self.loss_size, "must be >= 4")
         _check(self.max_steps is None or self.max_steps >= 1, n, "max_steps", self.max_steps, "must be >= 1")
+        _check(self.object_renders >= 0, n, "object_renders", self.object_renders, "must be >= 0")
+        _check(all(len(x) == 2 and 0 < x[0] <= 1 and int(x[1]) >= 1 for x in self.symmetry_curriculum)
+               and list(self.symmetry_curriculum) == sorted(self.symmetry_curriculum), n, "symmetry_curriculum",
+               self.symmetry_curriculum, "needs (fraction in (0, 1], k >= 1) pairs in increasing fraction")
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides: Any) -> TrainConfig:
@@ -322,9 +332,7 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     cache = Path(cache_dir) / f"crops_{key}.pt" if cache_dir is not None else None
     if cache is not None and cache.is_file():
-        blob = torch.load(cache, map_location="cpu", weights_only=True)
-        return CropSet(blob["rgb"], blob["noc"], blob["inst"], blob["sym"], blob["target"],
-                       [(str(a), int(b)) for a, b in blob["sources"]], float(blob["context"]))
+        return _load_crop_cache(cache)
     crops: list[dict[str, Any]] = []
     jobs = [(i, input_size, margin, context, min_object_pixels) for i in range(n)]
     bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
@@ -342,12 +350,115 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
     bar.close()
     cs = _stack(crops, context, desc, min_object_pixels)
     if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
-        torch.save({"rgb": cs.rgb, "noc": cs.noc, "inst": cs.inst, "sym": cs.sym, "target": cs.target,
-                    "sources": [list(x) for x in cs.sources], "context": cs.context}, tmp)
-        tmp.replace(cache)
+        _save_crop_cache(cache, cs)
     return cs
+
+
+def _load_crop_cache(path: Path) -> CropSet:
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    return CropSet(blob["rgb"], blob["noc"], blob["inst"], blob["sym"], blob["target"],
+                   [(str(a), int(b)) for a, b in blob["sources"]], float(blob["context"]))
+
+
+def _save_crop_cache(path: Path, cs: CropSet) -> None:
+    """Atomic ``torch.save`` of a crop set (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    torch.save({"rgb": cs.rgb, "noc": cs.noc, "inst": cs.inst, "sym": cs.sym, "target": cs.target,
+                "sources": [list(x) for x in cs.sources], "context": cs.context}, tmp)
+    tmp.replace(path)
+
+
+OBJECT_CHUNK = 64  # object renders per deterministic chunk (its own seed)
+
+_WORKER_RENDERER: Any = None
+
+
+def _init_object_worker(size: int, threads: int) -> None:
+    global _WORKER_RENDERER
+    from .render.renderer import Renderer
+
+    torch.set_num_threads(threads)
+    _WORKER_RENDERER = Renderer(size, size)
+
+
+def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]) -> list[dict[str, Any]]:
+    from .data.objects import sample_object_render
+
+    chunk, count, seed, split, rcfg, input_size, margin, context, min_px = args
+    cfg = ObjectRenderConfig.from_dict(rcfg)
+    rng = np.random.default_rng([int(seed), int(chunk), 0x0B1EC7])
+    side = round(input_size * context)
+    out: list[dict[str, Any]] = []
+    while len(out) < count:
+        frame = sample_object_render(_WORKER_RENDERER, rng, split, cfg)
+        if int(frame.masks.sum()) < min_px:
+            continue
+        c = crop_frame_object(frame, 1, margin, context, side)
+        if c is None or not bool((c["inst"] == 0).any()):
+            continue
+        c["source"] = (f"object-{split}-{seed}", chunk * OBJECT_CHUNK + len(out))
+        out.append({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in c.items()})
+    return out
+
+
+def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, input_size: int, margin: float,
+                    context: float, min_object_pixels: int, workers: int = 1,
+                    cache_dir: str | Path | None = None, desc: str = "object renders",
+                    progress: bool = True) -> CropSet:
+    """``n`` object-centric renders (``data.objects``) cut like the room crops, as a ``CropSet``.
+
+    Deterministic: chunk ``i`` of ``OBJECT_CHUNK`` renders draws from the seed ``(seed, i)``, so the
+    result does not depend on ``workers``. Cached under ``cache_dir`` like ``crop_set_from_dataset``.
+    """
+    if split not in ("train", "val", "test"):
+        raise InputError(f"object renders: split {split!r} is not train, val or test")
+    key_src = json.dumps({"objects": cfg.to_dict(), "n": n, "seed": seed, "split": split, "input_size": input_size,
+                          "margin": margin, "context": context, "min_px": min_object_pixels, "v": 1},
+                         sort_keys=True, default=str)
+    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
+    cache = Path(cache_dir) / f"objects_{key}.pt" if cache_dir is not None else None
+    if cache is not None and cache.is_file():
+        return _load_crop_cache(cache)
+    jobs = [(i, min(OBJECT_CHUNK, n - i * OBJECT_CHUNK), seed, split, cfg.to_dict(), input_size, margin, context,
+             min_object_pixels) for i in range(math.ceil(n / OBJECT_CHUNK))]
+    crops: list[dict[str, Any]] = []
+    bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
+    def take(res: list[dict[str, Any]]) -> None:
+        crops.extend({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in c.items()} for c in res)
+        bar.update(len(res))
+
+    if workers <= 1:
+        global _WORKER_RENDERER
+        keep = _WORKER_RENDERER
+        from .render.renderer import Renderer
+
+        _WORKER_RENDERER = Renderer(cfg.size, cfg.size)
+        try:
+            for job in jobs:
+                take(_object_job(job))
+        finally:
+            _WORKER_RENDERER.release()
+            _WORKER_RENDERER = keep
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_object_worker, initargs=(cfg.size, 1)) as pool:
+            for res in pool.imap(_object_job, jobs):
+                take(res)
+    bar.close()
+    cs = _stack(crops, context, desc, min_object_pixels)
+    if cache is not None:
+        _save_crop_cache(cache, cs)
+    return cs
+
+
+def concat_crop_sets(a: CropSet, b: CropSet) -> CropSet:
+    """The crops of ``a`` then ``b`` (same side and context)."""
+    if a.rgb.shape[1:] != b.rgb.shape[1:] or a.context != b.context:
+        raise InputError(f"crop sets differ: {tuple(a.rgb.shape[1:])} context {a.context} vs "
+                         f"{tuple(b.rgb.shape[1:])} context {b.context}")
+    return CropSet(torch.cat([a.rgb, b.rgb]), torch.cat([a.noc, b.noc]), torch.cat([a.inst, b.inst]),
+                   torch.cat([a.sym, b.sym]), torch.cat([a.target, b.target]), a.sources + b.sources, a.context)
 
 
 def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size: int,
@@ -511,6 +622,14 @@ def train_context(cfg: TrainConfig) -> float:
     return 1 + cfg.jitter_scale + 2 * cfg.jitter_shift + 0.02
 
 
+def symmetry_floor(curriculum: Sequence[Sequence[float]], step: int, total_steps: int) -> int:
+    """The minimum symmetry order the loss uses at ``step`` (1 = the labels as they are)."""
+    for frac, k in curriculum:
+        if step < frac * total_steps:
+            return int(k)
+    return 1
+
+
 def _step_generator(seed: int, step: int, rank: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + step * 7919 + rank * 104_729) % (2**63))
 
@@ -543,6 +662,11 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
         train_crops = crop_set_from_dataset(cfg.train_data, mcfg.input_size, cfg.crop_margin, train_context(cfg),
                                             cfg.min_object_pixels, cfg.max_train_frames, cfg.data_workers,
                                             cache_dir, desc="train crops", progress=show)
+        if cfg.object_renders > 0:
+            objs = object_crop_set(cfg.object_renders, cfg.seed, "train", cfg.object_render, mcfg.input_size,
+                                   cfg.crop_margin, train_context(cfg), cfg.min_object_pixels, cfg.data_workers,
+                                   cache_dir, progress=show)
+            train_crops = concat_crop_sets(train_crops, objs)
     if val_crops is None and cfg.val_data:
         val_crops = crop_set_from_dataset(cfg.val_data, mcfg.input_size, cfg.crop_margin, 1.0,
                                           cfg.min_object_pixels, cfg.max_val_frames, cfg.data_workers,
@@ -626,7 +750,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
             outp = net(batch["images"].to(device))
             logits = F.interpolate(outp["noc_logits"], size=(loss_size, loss_size), mode="bilinear",
                                    align_corners=False)
-            L = noc_loss(logits, batch["noc"].to(device), batch["inst"].to(device), batch["sym"].to(device),
+            sym = batch["sym"].clamp(min=symmetry_floor(cfg.symmetry_curriculum, step, total))
+            L = noc_loss(logits, batch["noc"].to(device), batch["inst"].to(device), sym.to(device),
                          mcfg.n_bins, cfg.noc_lambda)
             optimizer.zero_grad(set_to_none=True)
             L.total.backward()

@@ -115,6 +115,32 @@ def test_save_load_round_trip(tmp_path, capsys):
     torch.testing.assert_close(with_head(x)["noc_logits"], m(x)["noc_logits"], rtol=0, atol=0)
 
 
+def test_batch_norm_and_noc_on_raw_features(tmp_path):
+    cfg = FeatureModelConfig.from_dict({**TINY.to_dict(), "norm": "batch", "noc_input": "features"})
+    m = _model(cfg)
+    assert any(isinstance(x, torch.nn.BatchNorm2d) for x in m.encoder.modules())
+    assert any(isinstance(x, torch.nn.BatchNorm2d) for x in m.head.modules())
+    assert not any(isinstance(x, torch.nn.GroupNorm) for x in m.modules())
+    x = torch.rand(3, 3, 64, 64)
+    m.train()
+    m(x)  # one training-mode pass moves the running statistics
+    m.eval()
+    out = m(x)
+    # the NOC head reads the raw DPT features: scaling them (not the unit descriptors) changes its logits
+    torch.testing.assert_close(out["noc_logits"], m.noc_head(out["features"]))
+    assert not torch.allclose(out["noc_logits"], m.noc_head(out["descriptors"]))
+    # BatchNorm's integer buffers (num_batches_tracked) are part of the saved, hashed weights
+    h = save_model(m, tmp_path / "bn.pt")
+    loaded = load_model(tmp_path / "bn.pt", verbose=False)
+    assert loaded.weights_hash == h
+    img = _image()
+    np.testing.assert_array_equal(m.featurize(img), loaded.featurize(img))
+    with pytest.raises(ConfigError, match="norm"):
+        FeatureModelConfig(norm="layer")
+    with pytest.raises(ConfigError, match="noc_input"):
+        FeatureModelConfig(noc_input="logits")
+
+
 def test_inference_file_without_noc_head(tmp_path):
     m = _model()
     path = tmp_path / "m.pt"

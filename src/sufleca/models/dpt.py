@@ -22,14 +22,23 @@ def _gn(c: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(32, max(1, c // 8)), c)
 
 
-class ResidualUnit(nn.Module):
-    """x + conv(relu(gn(conv(relu(gn(x)))))) with 3x3 convs (pre-activation)."""
+def _norm(kind: str, c: int) -> nn.Module:
+    if kind == "group":
+        return _gn(c)
+    if kind == "batch":
+        return nn.BatchNorm2d(c)
+    raise InputError(f"norm {kind!r} not in ('group', 'batch')")
 
-    def __init__(self, c: int):
+
+class ResidualUnit(nn.Module):
+    """x + conv(relu(norm(conv(relu(norm(x)))))) with 3x3 convs (pre-activation); norm is
+    GroupNorm (``"group"``, METHOD §2) or BatchNorm (``"batch"``)."""
+
+    def __init__(self, c: int, norm: str = "group"):
         super().__init__()
-        self.norm1 = _gn(c)
+        self.norm1 = _norm(norm, c)
         self.conv1 = nn.Conv2d(c, c, 3, padding=1)
-        self.norm2 = _gn(c)
+        self.norm2 = _norm(norm, c)
         self.conv2 = nn.Conv2d(c, c, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -55,17 +64,17 @@ class DPTHead(nn.Module):
 
     in_channels: channels of the four taps (fine to coarse); resample: per-tap factors
     ((4, 2, 1, 0.5) for ViT taps on one grid, (1, 1, 1, 1) for CNN taps); hidden: fusion channels;
-    dim: descriptor channels.
+    dim: descriptor channels; norm: ``"group"`` or ``"batch"`` in the residual units.
     """
 
     def __init__(self, in_channels: tuple[int, ...], dim: int, hidden: int = 128,
-                 resample: tuple[float, ...] = (1, 1, 1, 1)):
+                 resample: tuple[float, ...] = (1, 1, 1, 1), norm: str = "group"):
         super().__init__()
         if len(in_channels) != 4 or len(resample) != 4:
             raise InputError(f"DPTHead: need 4 taps, got in_channels={in_channels} resample={resample}")
         self.proj = nn.ModuleList(nn.Conv2d(c, hidden, 1) for c in in_channels)
         self.resample = nn.ModuleList(_resample(hidden, f) for f in resample)
-        self.fuse = nn.ModuleList(ResidualUnit(hidden) for _ in in_channels)
+        self.fuse = nn.ModuleList(ResidualUnit(hidden, norm) for _ in in_channels)
         self.out = nn.Conv2d(hidden, dim, 3, padding=1)
         self.dim = dim
 

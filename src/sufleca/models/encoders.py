@@ -327,22 +327,34 @@ def vit_from_hub(name: str) -> ViTEncoder:
 # Small CNN trained from scratch
 
 
+NORMS = ("group", "batch")
+
+
 def _gn(c: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(8, c // 4) if c >= 8 else 1, c)
 
 
-class _BasicBlock(nn.Module):
-    """ResNet basic block (3x3, 3x3) with GroupNorm; a strided 1x1 projection when shapes change."""
+def norm_layer(kind: str, c: int) -> nn.Module:
+    """A normalisation over ``c`` channels: ``"group"`` (GroupNorm) or ``"batch"`` (BatchNorm2d)."""
+    if kind == "group":
+        return _gn(c)
+    if kind == "batch":
+        return nn.BatchNorm2d(c)
+    raise InputError(f"norm {kind!r} not in {NORMS}")
 
-    def __init__(self, cin: int, cout: int, stride: int = 1):
+
+class _BasicBlock(nn.Module):
+    """ResNet basic block (3x3, 3x3) with ``norm``; a strided 1x1 projection when shapes change."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, norm: str = "group"):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False)
-        self.norm1 = _gn(cout)
+        self.norm1 = norm_layer(norm, cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, padding=1, bias=False)
-        self.norm2 = _gn(cout)
+        self.norm2 = norm_layer(norm, cout)
         self.skip = None
         if stride != 1 or cin != cout:
-            self.skip = nn.Sequential(nn.Conv2d(cin, cout, 1, stride=stride, bias=False), _gn(cout))
+            self.skip = nn.Sequential(nn.Conv2d(cin, cout, 1, stride=stride, bias=False), norm_layer(norm, cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)))
@@ -358,20 +370,20 @@ class SmallCNNEncoder(nn.Module):
     """
 
     def __init__(self, channels: tuple[int, int, int, int] = (32, 64, 128, 192),
-                 blocks: tuple[int, int, int, int] = (1, 2, 2, 1)):
+                 blocks: tuple[int, int, int, int] = (1, 2, 2, 1), norm: str = "group"):
         super().__init__()
         if len(channels) != 4 or len(blocks) != 4:
             raise InputError(f"SmallCNNEncoder: need 4 stages, got channels={channels} blocks={blocks}")
         self.norm_in = _Normalise()
         c0 = channels[0]
         self.stem = nn.Sequential(
-            nn.Conv2d(3, c0 // 2, 3, stride=2, padding=1, bias=False), _gn(c0 // 2), nn.ReLU(inplace=True),
-            nn.Conv2d(c0 // 2, c0, 3, stride=2, padding=1, bias=False), _gn(c0), nn.ReLU(inplace=True))
+            nn.Conv2d(3, c0 // 2, 3, stride=2, padding=1, bias=False), norm_layer(norm, c0 // 2), nn.ReLU(inplace=True),
+            nn.Conv2d(c0 // 2, c0, 3, stride=2, padding=1, bias=False), norm_layer(norm, c0), nn.ReLU(inplace=True))
         stages = []
         cin = c0
         for i, (c, n) in enumerate(zip(channels, blocks)):
-            layers = [_BasicBlock(cin, c, stride=1 if i == 0 else 2)]
-            layers += [_BasicBlock(c, c) for _ in range(n - 1)]
+            layers = [_BasicBlock(cin, c, stride=1 if i == 0 else 2, norm=norm)]
+            layers += [_BasicBlock(c, c, norm=norm) for _ in range(n - 1)]
             stages.append(nn.Sequential(*layers))
             cin = c
         self.stages = nn.ModuleList(stages)

@@ -59,7 +59,10 @@ class FeatureModelConfig(ConfigBase):
     patch size for a ViT); blend: concatenate last-layer encoder features to the descriptors;
     hidden: DPT fusion channels; noc_hidden: NOC head hidden channels; cnn_channels / cnn_blocks:
     the small CNN's stages; encoder_weights: a local pretrained-encoder file loaded at construction
-    (ViT encoders; ``None`` leaves them as built, e.g. when a full model file follows).
+    (ViT encoders; ``None`` leaves them as built, e.g. when a full model file follows); norm: the
+    small CNN's and DPT head's normalisation, ``"group"`` (METHOD §2) or ``"batch"`` (trains faster
+    from scratch); noc_input: what the NOC head reads, the unit ``"descriptors"`` or the raw DPT
+    ``"features"`` before normalisation (an easier path for the gradient from scratch).
     """
 
     encoder: str = SMALL_CNN
@@ -72,6 +75,8 @@ class FeatureModelConfig(ConfigBase):
     cnn_channels: tuple[int, int, int, int] = (32, 64, 128, 192)
     cnn_blocks: tuple[int, int, int, int] = (1, 2, 2, 1)
     encoder_weights: str | None = None
+    norm: str = "group"
+    noc_input: str = "descriptors"
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -79,6 +84,11 @@ class FeatureModelConfig(ConfigBase):
         _check(self.encoder in known, n, "encoder", self.encoder, f"must be one of {known}")
         _check(self.dim >= 1, n, "dim", self.dim, "must be >= 1")
         _check(self.n_bins >= 2, n, "n_bins", self.n_bins, "must be >= 2")
+        _check(self.norm in ("group", "batch"), n, "norm", self.norm, "must be 'group' or 'batch'")
+        _check(self.norm == "group" or self.encoder == SMALL_CNN, n, "norm", self.norm,
+               "'batch' is for the small CNN (the ViT encoders keep their LayerNorms and a GroupNorm head)")
+        _check(self.noc_input in ("descriptors", "features"), n, "noc_input", self.noc_input,
+               "must be 'descriptors' or 'features'")
         _check(self.hidden >= 8, n, "hidden", self.hidden, "must be >= 8")
         _check(self.noc_hidden >= 1, n, "noc_hidden", self.noc_hidden, "must be >= 1")
         mult = 32 if self.encoder == SMALL_CNN else VIT_SPECS[self.encoder].patch_size
@@ -112,7 +122,7 @@ def _tensor_digest(sd: Mapping[str, torch.Tensor]) -> str:
         h.update(k.encode())
         h.update(str(tuple(t.shape)).encode())
         h.update(str(t.dtype).encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()[:16]
 
 
@@ -127,14 +137,14 @@ class FeatureModel(nn.Module, DenseFeaturizer):
         cfg = config or FeatureModelConfig()
         self.config = cfg
         if cfg.encoder == SMALL_CNN:
-            self.encoder: nn.Module = SmallCNNEncoder(cfg.cnn_channels, cfg.cnn_blocks)
+            self.encoder: nn.Module = SmallCNNEncoder(cfg.cnn_channels, cfg.cnn_blocks, cfg.norm)
             resample: tuple[float, ...] = (1, 1, 1, 1)
         else:
             self.encoder = ViTEncoder(VIT_SPECS[cfg.encoder])
             if cfg.encoder_weights is not None:
                 load_vit_weights(self.encoder, cfg.encoder_weights)
             resample = (4, 2, 1, 0.5)
-        self.head = DPTHead(tuple(self.encoder.channels), cfg.dim, cfg.hidden, resample)
+        self.head = DPTHead(tuple(self.encoder.channels), cfg.dim, cfg.hidden, resample, cfg.norm)
         self.noc_head = NOCHead(cfg.dim, cfg.n_bins, cfg.noc_hidden) if with_noc_head else None
         self.dim = cfg.out_dim
         self.input_size = cfg.input_size
@@ -177,7 +187,7 @@ class FeatureModel(nn.Module, DenseFeaturizer):
         desc = out["descriptors"]
         result = {"features": out["features"]}
         if self.noc_head is not None and with_noc:
-            result["noc_logits"] = self.noc_head(desc)
+            result["noc_logits"] = self.noc_head(desc if self.config.noc_input == "descriptors" else out["features"])
         if self.config.blend:
             last = F.interpolate(enc["last"], size=desc.shape[-2:], mode="bilinear", align_corners=False)
             desc = F.normalize(torch.cat([desc, F.normalize(last, dim=1)], dim=1), dim=1)
