@@ -100,3 +100,19 @@ def test_align_many_image_mode(scene, aligner_factory):
     al = aligner_factory(pool={"crop_margin": None})
     res = al.align_many(out.rgb, out.depth, cam, [out.instance == 1, out.instance == 1], [mesh, mesh])
     assert len(res) == 2 and all(r.status in ("ok", "too_few_matches", "ransac_failed") for r in res)
+
+
+def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_factory):
+    mesh, _, T, _ = scene
+    res = aligner_factory(verify={"n_views": 3}).align(_obs(scene), mesh)
+    assert res.status == "ok", res.message
+    tried = res.diagnostics["verify"]
+    scores = np.asarray(res.diagnostics["view_scores"])
+    # the three best-scoring views, best first, each fitted
+    assert [t["view"] for t in tried] == [int(v) for v in np.argsort(-scores, kind="stable")[:3]]
+    ok = [t["agreement"] for t in tried if t["status"] == "ok"]
+    assert res.diagnostics["agreement"] == max(ok) and res.view in [t["view"] for t in tried]
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
+    # n_views = 1 is the paper's path: no verification diagnostics
+    assert "verify" not in aligner_factory().align(_obs(scene), mesh).diagnostics

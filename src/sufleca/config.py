@@ -258,6 +258,23 @@ class PoolConfig(ConfigBase):
 
 
 @dataclasses.dataclass(frozen=True)
+class VerifyConfig(ConfigBase):
+    """Our addition to METHOD §5.4: fit the ``n_views`` best-scoring views (steps 5-10 each) and
+    keep the pose whose posed CAD lies within ``max(tau_min, tau_rel * spread)`` of most observed
+    points (``geometry.verify``). ``n_views = 1`` is the paper's single render selection."""
+
+    n_views: int = 1
+    tau_rel: float = 0.1
+    tau_min: float = 0.02
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
+        _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
+        _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
 class AlignerConfig(ConfigBase):
     """The whole alignment of one instance (METHOD §5), stage by stage."""
 
@@ -267,6 +284,7 @@ class AlignerConfig(ConfigBase):
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
     ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
     pool: PoolConfig = dataclasses.field(default_factory=PoolConfig)
+    verify: VerifyConfig = dataclasses.field(default_factory=VerifyConfig)
     n_source_points: int = 1024  # at most this many source points of the chosen view enter matching
 
     def __post_init__(self) -> None:

@@ -26,6 +26,7 @@ from .errors import InputError
 from .geometry.cleaning import lift_and_clean
 from .geometry.fit_score import fit_score
 from .geometry.sampling import fps
+from .geometry.verify import agreement_threshold, surface_agreement
 from .matching.consistency import filter_correspondences
 from .matching.matchers import match
 from .matching.view_selection import select_view
@@ -178,13 +179,45 @@ class Aligner:
         desc = np.ascontiguousarray(desc, dtype=np.float32)
         timer.lap("featurize")
 
-        # 4. render selection over the pool's views
+        # 4. render selection over the pool's views (and, with verify.n_views > 1, the runners-up)
         n_sel = min(cfg.sampling.n_select, len(desc))
         views = [pool.view(v) for v in range(pool.n_views)]
         best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
         diag["view_scores"] = [float(x) for x in view_scores]
         timer.lap("render_select")
+        n_try = min(cfg.verify.n_views, pool.n_views)
+        if n_try <= 1:
+            return self._fit_view(best, views, desc, q_all, lifted.X_cam, timer, diag)
+        # stable order: higher score first, ties by the lower index (the same V* as select_view)
+        ranked = [best] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
+        surface = np.concatenate([v[1] for v in views])
+        tau = agreement_threshold(lifted.X_cam, cfg.verify.tau_rel, cfg.verify.tau_min)
+        first: AlignmentResult | None = None
+        chosen: AlignmentResult | None = None
+        tried = []
+        for v in ranked[:n_try]:
+            res = self._fit_view(v, views, desc, q_all, lifted.X_cam, timer, dict(diag))
+            first = first or res
+            agree = None
+            if res.status == "ok" and res.T_cam_from_cad is not None:
+                agree = surface_agreement(lifted.X_cam, surface, res.T_cam_from_cad, tau)
+                if chosen is None or agree > chosen.diagnostics["agreement"]:
+                    res.diagnostics["agreement"] = agree
+                    chosen = res
+            tried.append({"view": int(v), "status": res.status, "agreement": agree})
+            timer.lap("verify")
+        out = chosen if chosen is not None else first
+        assert out is not None
+        out.diagnostics["verify"] = tried
+        out.diagnostics["verify_tau"] = tau
+        out.timings_ms = timer.total()
+        return out
 
+    def _fit_view(self, view: int, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], desc: np.ndarray,
+                  q_all: np.ndarray, X_cam: np.ndarray, timer: _Timer, diag: dict[str, Any]) -> AlignmentResult:
+        """METHOD §5 steps 5-11 against one view of the pool (``views[view]``)."""
+        cfg = self.config
+        best = view
         # 5. matching against (at most n_source_points FPS points of) the chosen view
         _, src_xyz, src_desc = views[best]
         if len(src_xyz) > cfg.n_source_points:
@@ -222,7 +255,7 @@ class Aligner:
         score = fit_score(corr.p_cad[inl], corr.q_cam[inl], rr.T)
         diag["correspondences"] = corr
         diag["inliers"] = inl
-        diag["X_cam"] = lifted.X_cam
+        diag["X_cam"] = X_cam
         timer.lap("ransac")
         return AlignmentResult("ok", rr.T, fit_score=float(score), view=int(best), n_correspondences=len(corr),
                                n_inliers=int(inl.sum()), timings_ms=timer.total(),

@@ -242,7 +242,9 @@ def test_run_benchmark_writes_results(ds, tmp_path):
 
 
 def test_variants():
-    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained"]
+    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "full_verify3"]
+    assert VARIANTS["full_verify3"].aligner_config().verify.n_views == 3
+    assert VARIANTS["full"].aligner_config().verify.n_views == 1
     assert VARIANTS["nn"].aligner_config().matcher.method == "nn"
     assert not VARIANTS["mutual_knn"].aligner_config().filter.enabled
     assert VARIANTS["full"].aligner_config().filter.enabled and VARIANTS["untrained"].features == "untrained"

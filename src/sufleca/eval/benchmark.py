@@ -78,6 +78,8 @@ VARIANTS: dict[str, Variant] = {
                           description="mutual k-NN, no filter"),
     "full": Variant("full", {}, description="mutual k-NN + geometric filter"),
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
+    "full_verify3": Variant("full_verify3", {"verify": {"n_views": 3}},
+                            description="full method, 3 best views fitted, geometric verification"),
 }
 
 
