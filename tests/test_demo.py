@@ -41,3 +41,35 @@ def test_format_table_marks_failures():
            "correct": False, "result": {"status": "too_few_matches", "timings_ms": {"total": 12.0}}}
     text = format_table([row])
     assert "too_few_matches" in text and " no " in text and "-" in text.splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_shipped_model_aligns_clean_generated_scenes(tmp_path):
+    """Issue #7's end-to-end check with the shipped model: clean depth, exact CADs, true masks.
+
+    Five generated rooms (scene seeds 0-4, fixed before the model was trained), all their objects
+    pooled: every status "ok" and the median rotation error under 20 degrees.
+    """
+    if not default_model_shipped():
+        pytest.skip("the default model (src/sufleca/assets/default_model.pt) is not in this build")
+    import numpy as np
+
+    from sufleca.demo import make_demo_frame
+    from sufleca.eval.errors import pose_errors
+    from sufleca.models.registry import load_featurizer
+    from sufleca.pipeline import Aligner
+
+    aligner = Aligner(model=load_featurizer(None), pool_cache=tmp_path / "pools")
+    statuses, rot = [], []
+    for seed in range(5):
+        frame, meshes = make_demo_frame(seed, "none")
+        objs = [o for o in frame.objects if np.any(frame.masks == o.instance_id)]
+        res = aligner.align_many(frame.rgb, frame.depth, frame.camera, [frame.masks == o.instance_id for o in objs],
+                                 [meshes[o.instance_id] for o in objs])
+        statuses += [r.status for r in res]
+        err = pose_errors([r.T_cam_from_cad if r.ok else None for r in res], [o.T_cam_from_cad for o in objs],
+                          [o.symmetry for o in objs])
+        rot += list(err.rotation_deg)
+    assert len(statuses) >= 12
+    assert statuses == ["ok"] * len(statuses), statuses
+    assert float(np.median(rot)) < 20.0, np.round(rot).tolist()

@@ -110,9 +110,35 @@ def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_
     scores = np.asarray(res.diagnostics["view_scores"])
     # the three best-scoring views, best first, each fitted
     assert [t["view"] for t in tried] == [int(v) for v in np.argsort(-scores, kind="stable")[:3]]
-    ok = [t["agreement"] for t in tried if t["status"] == "ok"]
-    assert res.diagnostics["agreement"] == max(ok) and res.view in [t["view"] for t in tried]
+    ok = [t for t in tried if t["status"] == "ok"]
+    kept = next(t for t in ok if t["view"] == res.view)
+    # the first fitted view stands unless a later one agrees better by more than the margin
+    assert res.diagnostics["agreement"] == kept["agreement"]
+    assert all(t["agreement"] <= kept["agreement"] + 0.05 for t in ok)
+    if kept is not ok[0]:
+        assert kept["agreement"] > ok[0]["agreement"] + 0.05
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
     # n_views = 1 is the paper's path: no verification diagnostics
     assert "verify" not in aligner_factory().align(_obs(scene), mesh).diagnostics
+
+
+def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_factory, monkeypatch):
+    mesh, _, T, _ = scene
+    import sufleca.pipeline as pl
+
+    real = pl.Aligner._fit_view
+    state = {"first": None}
+
+    def failing_first(self, view, *args, **kw):
+        if state["first"] is None:
+            state["first"] = view
+            return self._fail("too_few_matches", "forced", args[4], args[5], view=view)
+        return real(self, view, *args, **kw)
+
+    monkeypatch.setattr(pl.Aligner, "_fit_view", failing_first)
+    res = aligner_factory(verify={"n_views": 3, "margin": 1.0}).align(_obs(scene), mesh)
+    assert res.status == "ok" and res.view != state["first"]
+    assert res.diagnostics["verify"][0] == {"view": state["first"], "status": "too_few_matches", "agreement": None}
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.rotation_deg[0] < 10

@@ -261,17 +261,22 @@ class PoolConfig(ConfigBase):
 class VerifyConfig(ConfigBase):
     """Our addition to METHOD §5.4: fit the ``n_views`` best-scoring views (steps 5-10 each) and
     keep the pose whose posed CAD lies within ``max(tau_min, tau_rel * spread)`` of most observed
-    points (``geometry.verify``). ``n_views = 1`` is the paper's single render selection."""
+    points (``geometry.verify``); a lower-scored view's pose replaces a higher-scored one's only when
+    its agreement is larger by more than ``margin`` (near-symmetric shapes agree either way);
+    ``margin = 1`` only falls back to the next views when a view's fit fails.
+    ``n_views = 1`` is the paper's single render selection."""
 
     n_views: int = 1
     tau_rel: float = 0.1
     tau_min: float = 0.02
+    margin: float = 0.05
 
     def __post_init__(self) -> None:
         n = type(self).__name__
         _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
         _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
         _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
+        _check(0 <= self.margin <= 1, n, "margin", self.margin, "must be in [0, 1] (1: only when a view fails)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -201,7 +201,8 @@ class Aligner:
             agree = None
             if res.status == "ok" and res.T_cam_from_cad is not None:
                 agree = surface_agreement(lifted.X_cam, surface, res.T_cam_from_cad, tau)
-                if chosen is None or agree > chosen.diagnostics["agreement"]:
+                # the better-scored view's pose stands unless another explains clearly more points
+                if chosen is None or agree > chosen.diagnostics["agreement"] + cfg.verify.margin:
                     res.diagnostics["agreement"] = agree
                     chosen = res
             tried.append({"view": int(v), "status": res.status, "agreement": agree})

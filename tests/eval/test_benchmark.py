@@ -242,7 +242,8 @@ def test_run_benchmark_writes_results(ds, tmp_path):
 
 
 def test_variants():
-    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "full_verify3"]
+    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "full_verify3",
+                             "full_fallback3"]
     assert VARIANTS["full_verify3"].aligner_config().verify.n_views == 3
     assert VARIANTS["full"].aligner_config().verify.n_views == 1
     assert VARIANTS["nn"].aligner_config().matcher.method == "nn"

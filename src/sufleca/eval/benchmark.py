@@ -80,6 +80,8 @@ VARIANTS: dict[str, Variant] = {
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
     "full_verify3": Variant("full_verify3", {"verify": {"n_views": 3}},
                             description="full method, 3 best views fitted, geometric verification"),
+    "full_fallback3": Variant("full_fallback3", {"verify": {"n_views": 3, "margin": 1.0}},
+                              description="full method, next best views only when a fit fails"),
 }
 
 
