@@ -142,3 +142,23 @@ def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_fact
     assert res.diagnostics["verify"][0] == {"view": state["first"], "status": "too_few_matches", "agreement": None}
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 10
+
+
+def test_matches_with_negative_similarity_still_align(scene, aligner_factory, monkeypatch):
+    # mutual k-NN has no cosine floor: with a weak model some kept pairs have similarity < 0
+    mesh, _, T, _ = scene
+    import sufleca.pipeline as pl
+    from sufleca.matching.matchers import Correspondences
+
+    real = pl.match
+
+    def some_negative(*args, **kw):
+        c = real(*args, **kw)
+        w = c.weights.copy()
+        w[::3] = -0.2
+        return Correspondences(c.q_cam, c.p_cad, w, c.target_idx, c.source_idx)
+
+    monkeypatch.setattr(pl, "match", some_negative)
+    res = aligner_factory().align(_obs(scene), mesh)
+    assert res.status == "ok", res.message
+    assert pose_errors(res.T_cam_from_cad, T, "__SYM_NONE").rotation_deg[0] < 5

@@ -37,6 +37,7 @@ from .robust.ransac import ransac_9d
 from .types import AlignmentResult, Camera, Observation
 
 CadLike = Mesh | str | Path
+MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
 
 
 class _Timer:
@@ -244,7 +245,9 @@ class Aligner:
                               f"{cfg.ransac.sample_size}", timer, diag, view=best, n_correspondences=len(corr))
 
         # 10. robust 9D fit with refit
-        rr = ransac_9d(corr.q_cam, corr.p_cad, corr.weights, cfg.ransac)
+        # weights = similarities (METHOD §5.5); a mutual k-NN pair can have a negative cosine, which
+        # carries no weight but must not be an error: floor them at a tiny positive weight
+        rr = ransac_9d(corr.q_cam, corr.p_cad, np.maximum(corr.weights, MIN_MATCH_WEIGHT), cfg.ransac)
         diag.update({"ransac_iterations": int(rr.n_iterations), "inlier_threshold": float(rr.threshold)})
         timer.lap("ransac")
         if rr.status != "ok" or rr.T is None:
