@@ -24,3 +24,16 @@ def test_unknown_command_is_an_argparse_error(capsys):
 def test_one_command_parser_parses_its_arguments():
     args = build_parser("demo").parse_args(["demo", "--out", "x"])
     assert args.command == "demo" and args.out == "x" and callable(args.func)
+
+
+def test_main_makes_openmp_wait_passively_unless_set(monkeypatch):
+    import os
+
+    from sufleca.cli import main
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert main([]) == 2
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    main([])
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
