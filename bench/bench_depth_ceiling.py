@@ -47,11 +47,11 @@ def main() -> None:
     rows = {}
     for name, use_gt in (("input depth", False), ("gt depth (baseline)", True)):
         e = shifts(ds, use_gt)
-        rows[name] = {"n_instances": int(len(e)), "median_shift_m": float(np.median(e)),
+        rows[name] = {"n_instances": len(e), "median_shift_m": float(np.median(e)),
                       "frac_under_threshold": float(np.mean(e <= args.threshold)),
                       "frac_under_half_threshold": float(np.mean(e <= args.threshold / 2))}
-    print(f"{'depth':22} {'n':>5} {'median shift m':>15} {'<= %.2f m' % args.threshold:>10} "
-          f"{'<= %.2f m' % (args.threshold / 2):>10}")
+    full, half = f"<= {args.threshold:.2f} m", f"<= {args.threshold / 2:.2f} m"
+    print(f"{'depth':22} {'n':>5} {'median shift m':>15} {full:>10} {half:>10}")
     for name, r in rows.items():
         print(f"{name:22} {r['n_instances']:>5} {r['median_shift_m']:>15.3f} {r['frac_under_threshold']:>10.3f} "
               f"{r['frac_under_half_threshold']:>10.3f}")
