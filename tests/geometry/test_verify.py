@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 
 from sufleca.errors import InputError
+from sufleca.geometry.transforms import rotation_about_axis
 from sufleca.geometry.verify import agreement_threshold, surface_agreement
 from sufleca.types import Transform9D
 
 
 def _rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return rotation_about_axis(np.array([0.0, 1.0, 0.0]), a)
 
 
 def test_agreement_is_one_at_the_true_pose_and_falls_for_a_half_turn():

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..config import ConfigBase, _check
+from ..geometry.transforms import rotation_about_axis
 from ..render.views import look_at, view_direction
 from ..types import Camera, Transform9D
 from .dataset import CATEGORIES
@@ -71,12 +72,6 @@ class ObjectRenderConfig(ConfigBase):
                "must be in [0, 1]")
 
 
-def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
 def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
                          cfg: ObjectRenderConfig) -> types.SimpleNamespace:
     """One annotated render, as a frame-like namespace for ``train.crop_frame_object``.
@@ -104,7 +99,8 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
         centre = mesh.center * scale
         eye = centre + ell * float(rng.uniform(*cfg.distance)) * view_direction(az, pol, mesh.up_axis)
         T_cam_from_scaled = look_at(eye, centre, mesh.up)
-        roll = _rot_about(np.array([0.0, 0.0, 1.0]), math.radians(float(rng.uniform(-cfg.roll_deg, cfg.roll_deg))))
+        roll = rotation_about_axis(np.array([0.0, 0.0, 1.0]),
+                                   math.radians(float(rng.uniform(-cfg.roll_deg, cfg.roll_deg))))
         # a small random shift of the look-at point keeps the object off the exact centre
         R = roll @ T_cam_from_scaled.R
         t = roll @ T_cam_from_scaled.t + np.r_[rng.uniform(-0.15, 0.15, 2) * ell, 0.0]
