@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
+from .encoders import norm_layer
 
 
 def _gn(c: int) -> nn.GroupNorm:
@@ -23,11 +24,7 @@ def _gn(c: int) -> nn.GroupNorm:
 
 
 def _norm(kind: str, c: int) -> nn.Module:
-    if kind == "group":
-        return _gn(c)
-    if kind == "batch":
-        return nn.BatchNorm2d(c)
-    raise InputError(f"norm {kind!r} not in ('group', 'batch')")
+    return norm_layer(kind, c, _gn)
 
 
 class ResidualUnit(nn.Module):

@@ -334,10 +334,11 @@ def _gn(c: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(8, c // 4) if c >= 8 else 1, c)
 
 
-def norm_layer(kind: str, c: int) -> nn.Module:
-    """A normalisation over ``c`` channels: ``"group"`` (GroupNorm) or ``"batch"`` (BatchNorm2d)."""
+def norm_layer(kind: str, c: int, group_norm: Any = _gn) -> nn.Module:
+    """A normalisation over ``c`` channels: ``"group"`` (``group_norm(c)``, this module's grouping by
+    default) or ``"batch"`` (BatchNorm2d)."""
     if kind == "group":
-        return _gn(c)
+        return group_norm(c)
     if kind == "batch":
         return nn.BatchNorm2d(c)
     raise InputError(f"norm {kind!r} not in {NORMS}")

@@ -35,6 +35,7 @@ from ..errors import InputError
 from .base import DenseFeaturizer, images_to_tensor
 from .dpt import DPTHead
 from .encoders import (
+    NORMS,
     TORCH_LOAD_ERRORS,
     VIT_SPECS,
     SmallCNNEncoder,
@@ -84,7 +85,7 @@ class FeatureModelConfig(ConfigBase):
         _check(self.encoder in known, n, "encoder", self.encoder, f"must be one of {known}")
         _check(self.dim >= 1, n, "dim", self.dim, "must be >= 1")
         _check(self.n_bins >= 2, n, "n_bins", self.n_bins, "must be >= 2")
-        _check(self.norm in ("group", "batch"), n, "norm", self.norm, "must be 'group' or 'batch'")
+        _check(self.norm in NORMS, n, "norm", self.norm, f"must be one of {NORMS}")
         _check(self.norm == "group" or self.encoder == SMALL_CNN, n, "norm", self.norm,
                "'batch' is for the small CNN (the ViT encoders keep their LayerNorms and a GroupNorm head)")
         _check(self.noc_input in ("descriptors", "features"), n, "noc_input", self.noc_input,
