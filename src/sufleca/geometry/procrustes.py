@@ -31,6 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import Transform9D
+from .arrays import match_weights, point_pairs
 
 # Numerical degeneracy of the single-problem solvers: a centred point set whose thinnest direction
 # is below this fraction of its widest (ratio of singular values) is treated as coplanar/collinear.
@@ -320,24 +321,9 @@ def _aniso_batch_kernel(P, Q, W, idx, tol, R_out, s_out, t_out, valid_out):
 # ---------------------------------------------------------------------------------------------
 
 def _points_pair(p: np.ndarray, q: np.ndarray, w: np.ndarray | None, *, finite: bool = True):
-    p = np.asarray(p, dtype=np.float64)
-    q = np.asarray(q, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise InputError(f"p_cad: expected shape Nx3, got {p.shape}")
-    if q.shape != p.shape:
-        raise InputError(f"q_cam: expected shape {p.shape} like p_cad, got {q.shape}")
-    if w is None:
-        w = np.ones(p.shape[0])
-    else:
-        w = np.asarray(w, dtype=np.float64)
-        if w.shape != (p.shape[0],):
-            raise InputError(f"weights: expected shape ({p.shape[0]},), got {w.shape}")
-    if finite:
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
-            raise InputError("p_cad/q_cam: contain NaN or inf")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise InputError("weights: must be finite and >= 0")
-    return p, q, w
+    p, q = point_pairs(p, q, "p_cad", "q_cam", finite=finite)
+    w = match_weights(w, p.shape[0], finite=finite)
+    return p, q, (np.ones(p.shape[0]) if w is None else w)
 
 
 # ---------------------------------------------------------------------------------------------

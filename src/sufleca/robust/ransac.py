@@ -47,8 +47,7 @@ import numba
 import numpy as np
 
 from ..config import RansacConfig
-from ..errors import InputError
-from ..geometry.arrays import point_pairs
+from ..geometry.arrays import match_weights, point_pairs
 from ..geometry.procrustes import fit_anisotropic_samples, refit_anisotropic
 from ..types import Transform9D
 
@@ -281,13 +280,7 @@ def ransac_9d(q_cam: np.ndarray, p_cad: np.ndarray, weights: np.ndarray | None,
     """
     q, p = point_pairs(q_cam, p_cad, "q_cam", "p_cad")
     N = q.shape[0]
-    w = None
-    if weights is not None:
-        w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (N,):
-            raise InputError(f"weights: expected shape ({N},), got {w.shape}")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise InputError("weights: must be finite and >= 0")
+    w = match_weights(weights, N)
     m = cfg.sample_size
     thr = inlier_threshold(q, cfg)
     if N < m:
