@@ -411,3 +411,14 @@ def test_curriculum_changes_the_loss_of_asymmetric_objects(data, tmp_path):
     eased = train(_cfg(data, epochs=1, max_steps=3, seed=3, symmetry_curriculum=((1.0, 4),)),
                   out_dir=tmp_path / "b", progress=False)
     assert eased.history[-1]["loss"] < plain.history[-1]["loss"]
+
+
+@pytest.mark.slow
+def test_object_crop_workers_match_single_process():
+    from sufleca.data.objects import ObjectRenderConfig
+    from sufleca.train import object_crop_set
+
+    cfg = ObjectRenderConfig(size=64, min_object_pixels=60)
+    one = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=1, progress=False)
+    two = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=2, progress=False)
+    _same_crops(one, two)

@@ -306,12 +306,29 @@ def _init_crop_worker(root: str, threads: int) -> None:
     _WORKER_DS = FrameDataset(root)
 
 
+def _to_pipe(crops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Crops with numpy arrays, to leave a worker process: numpy arrays travel by value through the
+    pipe (torch tensors would travel as shared-memory file descriptors, one per tensor, and exhaust
+    the descriptor limit)."""
+    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in c.items()} for c in crops]
+
+
+def _from_pipe(crops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Inverse of ``_to_pipe``."""
+    return [{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in c.items()} for c in crops]
+
+
+def _cache_path(cache_dir: str | Path | None, prefix: str, key: Mapping[str, Any]) -> Path | None:
+    """``cache_dir/<prefix>_<16 hex digits of the JSON of key>.pt`` (None without a cache folder)."""
+    if cache_dir is None:
+        return None
+    digest = hashlib.sha256(json.dumps(dict(key), sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return Path(cache_dir) / f"{prefix}_{digest}.pt"
+
+
 def _crop_job(args: tuple[int, int, float, float, int]) -> list[dict[str, Any]]:
     i, input_size, margin, context, min_px = args
-    crops = frame_crops(_WORKER_DS[i], input_size, margin, context, min_px)
-    # numpy arrays travel by value through the pipe (torch tensors would travel as shared-memory
-    # file descriptors, one per tensor, and exhaust the descriptor limit)
-    return [{k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in c.items()} for c in crops]
+    return _to_pipe(frame_crops(_WORKER_DS[i], input_size, margin, context, min_px))
 
 
 def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, context: float,
@@ -327,10 +344,8 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
 
     ds = FrameDataset(root)
     n = len(ds) if limit is None else min(limit, len(ds))
-    key_src = json.dumps({"info": ds.info, "input_size": input_size, "margin": margin, "context": context,
-                          "min_px": min_object_pixels, "n": n, "v": 1}, sort_keys=True, default=str)
-    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
-    cache = Path(cache_dir) / f"crops_{key}.pt" if cache_dir is not None else None
+    cache = _cache_path(cache_dir, "crops", {"info": ds.info, "input_size": input_size, "margin": margin,
+                                             "context": context, "min_px": min_object_pixels, "n": n, "v": 1})
     if cache is not None and cache.is_file():
         return _load_crop_cache(cache)
     crops: list[dict[str, Any]] = []
@@ -344,8 +359,7 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
         ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(workers, initializer=_init_crop_worker, initargs=(str(root), 1)) as pool:
             for res in pool.imap(_crop_job, jobs, chunksize=4):
-                crops.extend({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in c.items()}
-                             for c in res)
+                crops.extend(_from_pipe(res))
                 bar.update(1)
     bar.close()
     cs = _stack(crops, context, desc, min_object_pixels)
@@ -382,7 +396,9 @@ def _init_object_worker(size: int, threads: int) -> None:
     _WORKER_RENDERER = Renderer(size, size)
 
 
-def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]) -> list[dict[str, Any]]:
+def _object_chunk(renderer: Any, args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]
+                  ) -> list[dict[str, Any]]:
+    """The crops of one deterministic chunk of object renders (see ``object_crop_set``)."""
     from .data.objects import sample_object_render
 
     chunk, count, seed, split, rcfg, input_size, margin, context, min_px = args
@@ -391,15 +407,19 @@ def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, floa
     side = round(input_size * context)
     out: list[dict[str, Any]] = []
     while len(out) < count:
-        frame = sample_object_render(_WORKER_RENDERER, rng, split, cfg)
+        frame = sample_object_render(renderer, rng, split, cfg)
         if int(frame.masks.sum()) < min_px:
             continue
         c = crop_frame_object(frame, 1, margin, context, side)
         if c is None or not bool((c["inst"] == 0).any()):
             continue
         c["source"] = (f"object-{split}-{seed}", chunk * OBJECT_CHUNK + len(out))
-        out.append({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in c.items()})
+        out.append(c)
     return out
+
+
+def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]) -> list[dict[str, Any]]:
+    return _to_pipe(_object_chunk(_WORKER_RENDERER, args))
 
 
 def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, input_size: int, margin: float,
@@ -413,38 +433,32 @@ def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, inpu
     """
     if split not in ("train", "val", "test"):
         raise InputError(f"object renders: split {split!r} is not train, val or test")
-    key_src = json.dumps({"objects": cfg.to_dict(), "n": n, "seed": seed, "split": split, "input_size": input_size,
-                          "margin": margin, "context": context, "min_px": min_object_pixels, "v": 1},
-                         sort_keys=True, default=str)
-    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
-    cache = Path(cache_dir) / f"objects_{key}.pt" if cache_dir is not None else None
+    cache = _cache_path(cache_dir, "objects", {"objects": cfg.to_dict(), "n": n, "seed": seed, "split": split,
+                                               "input_size": input_size, "margin": margin, "context": context,
+                                               "min_px": min_object_pixels, "v": 1})
     if cache is not None and cache.is_file():
         return _load_crop_cache(cache)
     jobs = [(i, min(OBJECT_CHUNK, n - i * OBJECT_CHUNK), seed, split, cfg.to_dict(), input_size, margin, context,
              min_object_pixels) for i in range(math.ceil(n / OBJECT_CHUNK))]
     crops: list[dict[str, Any]] = []
     bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
-    def take(res: list[dict[str, Any]]) -> None:
-        crops.extend({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in c.items()} for c in res)
-        bar.update(len(res))
-
     if workers <= 1:
-        global _WORKER_RENDERER
-        keep = _WORKER_RENDERER
         from .render.renderer import Renderer
 
-        _WORKER_RENDERER = Renderer(cfg.size, cfg.size)
+        renderer = Renderer(cfg.size, cfg.size)
         try:
             for job in jobs:
-                take(_object_job(job))
+                res = _object_chunk(renderer, job)
+                crops.extend(res)
+                bar.update(len(res))
         finally:
-            _WORKER_RENDERER.release()
-            _WORKER_RENDERER = keep
+            renderer.release()
     else:
         ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(workers, initializer=_init_object_worker, initargs=(cfg.size, 1)) as pool:
             for res in pool.imap(_object_job, jobs):
-                take(res)
+                crops.extend(_from_pipe(res))
+                bar.update(len(res))
     bar.close()
     cs = _stack(crops, context, desc, min_object_pixels)
     if cache is not None:
