@@ -117,9 +117,7 @@ def _graph_from(q, p, s2, beta):
             pred = s2 * dp
             if abs(dq - pred) < beta * pred:
                 adj[i, j] = True
-    for i in range(n):
-        for j in range(i + 1, n):
-            adj[j, i] = adj[i, j]
+                adj[j, i] = True
     return adj
 
 
