@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from sufleca.config import AlignerConfig, MatcherConfig, RansacConfig
+from sufleca.config import AlignerConfig, MatcherConfig, RansacConfig, VerifyConfig
 from sufleca.errors import ConfigError
 
 
@@ -42,3 +42,16 @@ def test_frozen():
     cfg = RansacConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.seed = 3  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("bad", [{"turns": 3}, {"free_space_weight": -1.0}, {"refine_iters": -1},
+                                 {"max_observed_points": 8}, {"n_views": 0}])
+def test_invalid_verify_values(bad):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        VerifyConfig.from_dict(bad)
+
+
+def test_verify_active_only_when_it_adds_hypotheses_or_refines():
+    assert VerifyConfig().active and not VerifyConfig(enabled=False).active
+    assert not VerifyConfig(n_views=1, turns=1, refine_iters=0).active
+    assert VerifyConfig(n_views=1, turns=1, refine_iters=3).active

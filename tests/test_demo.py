@@ -8,6 +8,7 @@ from importlib import resources
 import pytest
 
 from sufleca.demo import format_table
+from sufleca.types import TIMING_KEYS
 
 RESULT_FIELDS = {"status", "R", "t", "s", "T_cam_from_cad", "fit_score", "view", "n_correspondences", "n_inliers",
                  "timings_ms", "config_hash"}
@@ -30,8 +31,7 @@ def test_demo_runs_and_writes_its_files(tmp_path):
     for obj in data["objects"]:
         assert RESULT_FIELDS <= set(obj["result"])
         assert {"category", "translation_m", "rotation_deg", "scale_pct", "correct"} <= set(obj)
-        assert set(obj["result"]["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac",
-                                                    "total"}
+        assert set(obj["result"]["timings_ms"]) == set(TIMING_KEYS) >= {"featurize", "verify", "total"}
     assert (tmp_path / "demo" / "overlay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "demo" / "scene.glb").read_bytes()[:4] == b"glTF"
 

@@ -64,8 +64,9 @@ def test_recovers_known_pose(scene, aligner_factory):
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
     assert np.isfinite(res.fit_score) and res.n_inliers >= 7
-    assert set(res.to_dict()["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac",
-                                                "total"}
+    timings = res.to_dict()["timings_ms"]
+    assert set(timings) == {"featurize", "render_select", "match", "filter", "ransac", "verify", "total"}
+    assert timings["verify"] > 0 and sum(v for k, v in timings.items() if k != "total") <= timings["total"] + 1e-6
     assert res.diagnostics["matcher"] == "mutual_knn" and "clique_size" in res.diagnostics
 
 
@@ -104,7 +105,8 @@ def test_align_many_image_mode(scene, aligner_factory):
 
 def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_factory):
     mesh, _, T, _ = scene
-    res = aligner_factory(verify={"n_views": 3}).align(_obs(scene), mesh)
+    res = aligner_factory(verify={"n_views": 3, "turns": 1, "free_space_weight": 0.0, "refine_iters": 0}).align(
+        _obs(scene), mesh)
     assert res.status == "ok", res.message
     tried = res.diagnostics["verify"]
     scores = np.asarray(res.diagnostics["view_scores"])
@@ -119,8 +121,9 @@ def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_
         assert kept["agreement"] > ok[0]["agreement"] + 0.05
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
-    # n_views = 1 is the paper's path: no verification diagnostics
-    assert "verify" not in aligner_factory().align(_obs(scene), mesh).diagnostics
+    # verification off is the paper's path: no verification diagnostics
+    assert "verify" not in aligner_factory(verify={"enabled": False}).align(_obs(scene), mesh).diagnostics
+    assert "verify" in aligner_factory().align(_obs(scene), mesh).diagnostics
 
 
 def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_factory, monkeypatch):
@@ -162,3 +165,38 @@ def test_matches_with_negative_similarity_still_align(scene, aligner_factory, mo
     res = aligner_factory().align(_obs(scene), mesh)
     assert res.status == "ok", res.message
     assert pose_errors(res.T_cam_from_cad, T, "__SYM_NONE").rotation_deg[0] < 5
+
+
+def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
+    # a chair (front and back differ): the fit is forced to come out turned by half a turn about up;
+    # with turns = 2 and the free-space term the verification turns it back
+    import sufleca.pipeline as pl
+    from sufleca.geometry.verify import turned_pose
+
+    mesh = noc_coloured(make_object("chair", 1).mesh)
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    eye = mesh.center + 2.4 * np.array([np.sin(0.5), 0.45, np.cos(0.5)])
+    T = look_at(eye, mesh.center, np.array([0.0, 1.0, 0.0]))
+    out = Renderer(640, 480).render(cam, [(mesh, T)], background=(90, 90, 90))
+    obs = Observation(out.rgb, out.depth, out.instance == 1, cam)
+    real = pl.Aligner._fit_view
+
+    def turned_fit(self, view, views, *args, **kw):
+        res = real(self, view, views, *args, **kw)
+        if res.status == "ok":
+            surface = np.concatenate([v[1] for v in views])
+            surface = surface[np.isfinite(surface).all(axis=1)]
+            res.T_cam_from_cad = turned_pose(res.T_cam_from_cad, 2, surface.min(axis=0), surface.max(axis=0))
+        return res
+
+    monkeypatch.setattr(pl.Aligner, "_fit_view", turned_fit)
+    plain = aligner_factory(verify={"enabled": False}).align(obs, mesh)
+    assert plain.status == "ok" and pose_errors(plain.T_cam_from_cad, T, "__SYM_NONE").rotation_deg[0] > 150
+    res = aligner_factory(verify={"n_views": 1, "turns": 2, "free_space_weight": 1.0, "refine_iters": 5}).align(
+        obs, mesh)
+    assert res.status == "ok" and res.diagnostics["turn_deg"] == 180
+    tried = res.diagnostics["verify"]
+    assert [t["turn_deg"] for t in tried] == [0, 180] and tried[1]["score"] > tried[0]["score"] + 0.05
+    assert tried[1]["free_space"] < tried[0]["free_space"]
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.rotation_deg[0] < 10 and err.translation_m[0] < 0.05

@@ -58,7 +58,8 @@ def test_result_json_fields():
     d = json.loads(res.to_json())
     assert set(d) >= {"status", "R", "t", "s", "T_cam_from_cad", "fit_score", "view", "n_correspondences",
                       "n_inliers", "timings_ms", "config_hash"}
-    assert set(d["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac", "total"}
+    assert set(d["timings_ms"]) == {"featurize", "render_select", "match", "filter", "ransac", "verify",
+                                     "total"}
     fail = AlignmentResult("too_few_matches").to_dict()
     assert fail["R"] is None and fail["fit_score"] is None
     with pytest.raises(ValueError):

@@ -259,17 +259,37 @@ class PoolConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class VerifyConfig(ConfigBase):
-    """Our addition to METHOD §5.4: fit the ``n_views`` best-scoring views (steps 5-10 each) and
-    keep the pose whose posed CAD lies within ``max(tau_min, tau_rel * spread)`` of most observed
-    points (``geometry.verify``); a lower-scored view's pose replaces a higher-scored one's only when
-    its agreement is larger by more than ``margin`` (near-symmetric shapes agree either way);
-    ``margin = 1`` only falls back to the next views when a view's fit fails.
-    ``n_views = 1`` is the paper's single render selection."""
+    """Geometric verification of the pose, our addition to METHOD §5.4 (``geometry.verify``);
+    ``enabled = False`` is the paper's single render selection and fit, as written.
 
-    n_views: int = 1
+    Hypotheses: the fits (steps 5-11) of the ``n_views`` best-scoring views, each also turned about
+    the CAD's up axis by multiples of ``360 / turns`` degrees (1: none, 2: a half turn, 4: quarter
+    turns; the posed box keeps its place and size, ``turned_pose``): descriptors that confuse an
+    object's front with its back give a consistent but turned pose. ``refine_iters`` > 0 moves each
+    hypothesis by translation-only ICP onto the observed points (``refine_translation``). Each
+    scores ``agreement - free_space_weight * violation``: the share of observed points within
+    ``tau = max(tau_min, tau_rel * spread)`` of the posed CAD surface (``surface_agreement``) less the
+    share of the posed surface that lies where the depth map sees through it
+    (``free_space_violation``). The best view's own pose stands unless another hypothesis scores
+    higher by more than ``margin`` (near-symmetric shapes score alike either way); ``margin = 1``
+    only falls back to the next views when a fit fails. The scores and the refinement use even
+    subsamples of at most ``max_surface_points`` CAD surface samples (the pool's point maps) and
+    ``max_observed_points`` lifted points. A turned pose keeps the ``fit_score`` of the
+    correspondence fit it came from (diagnostics ``turn_deg`` says which turn was kept).
+
+    The defaults were chosen on the synthetic benchmark (README, "Where this differs from the
+    paper"); ``n_views = 1, turns = 1, refine_iters = 0`` verifies nothing, as ``enabled = False``."""
+
+    enabled: bool = True
+    n_views: int = 3
     tau_rel: float = 0.1
     tau_min: float = 0.02
     margin: float = 0.05
+    turns: int = 2
+    free_space_weight: float = 1.0
+    refine_iters: int = 10
+    max_surface_points: int = 8192
+    max_observed_points: int = 2048
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -277,6 +297,16 @@ class VerifyConfig(ConfigBase):
         _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
         _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
         _check(0 <= self.margin <= 1, n, "margin", self.margin, "must be in [0, 1] (1: only when a view fails)")
+        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
+        _check(self.free_space_weight >= 0, n, "free_space_weight", self.free_space_weight, "must be >= 0")
+        _check(self.refine_iters >= 0, n, "refine_iters", self.refine_iters, "must be >= 0")
+        _check(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
+        _check(self.max_surface_points >= 64, n, "max_surface_points", self.max_surface_points, "must be >= 64")
+
+    @property
+    def active(self) -> bool:
+        """Whether any hypothesis beyond the best view's own pose is considered."""
+        return self.enabled and (self.n_views > 1 or self.turns > 1 or self.refine_iters > 0)
 
 
 @dataclasses.dataclass(frozen=True)

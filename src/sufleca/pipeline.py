@@ -14,6 +14,7 @@ robust fit's settings, and ``model`` picks the features.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,7 +27,13 @@ from .errors import InputError
 from .geometry.cleaning import lift_and_clean
 from .geometry.fit_score import fit_score
 from .geometry.sampling import fps
-from .geometry.verify import agreement_threshold, surface_agreement
+from .geometry.verify import (
+    agreement_threshold,
+    free_space_violation,
+    refine_translation,
+    surface_agreement,
+    turned_pose,
+)
 from .matching.consistency import filter_correspondences
 from .matching.matchers import match
 from .matching.view_selection import select_view
@@ -38,6 +45,13 @@ from .types import AlignmentResult, Camera, Observation
 
 CadLike = Mesh | str | Path
 MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
+
+
+def _even_subsample(X: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` rows of ``X``, evenly spaced (all of them when there are fewer)."""
+    if len(X) <= n:
+        return X
+    return X[np.linspace(0, len(X) - 1, n).astype(np.int64)]
 
 
 class _Timer:
@@ -186,27 +200,54 @@ class Aligner:
         best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
         diag["view_scores"] = [float(x) for x in view_scores]
         timer.lap("render_select")
-        n_try = min(cfg.verify.n_views, pool.n_views)
-        if n_try <= 1:
+        if not cfg.verify.active:
             return self._fit_view(best, views, desc, q_all, lifted.X_cam, timer, diag)
+        return self._verify(obs, best, view_scores, views, desc, q_all, lifted.X_cam, timer, diag)
+
+    def _verify(self, obs: Observation, best: int, view_scores: Sequence[float],
+                views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], desc: np.ndarray, q_all: np.ndarray,
+                X_cam: np.ndarray, timer: _Timer, diag: dict[str, Any]) -> AlignmentResult:
+        """Fit the ``verify.n_views`` best views, try each pose's ``verify.turns`` turns about up, and
+        keep the hypothesis with the best geometric score (``VerifyConfig``); the best view's own pose
+        stands unless another scores higher by more than ``verify.margin``."""
+        vcfg = self.config.verify
+        n_try = min(vcfg.n_views, len(views))
         # stable order: higher score first, ties by the lower index (the same V* as select_view)
         ranked = [best] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
         surface = np.concatenate([v[1] for v in views])
-        tau = agreement_threshold(lifted.X_cam, cfg.verify.tau_rel, cfg.verify.tau_min)
+        surface = surface[np.isfinite(surface).all(axis=1)]
+        lo, hi = surface.min(axis=0), surface.max(axis=0)
+        # even subsamples: the scores are fractions, the refinement a mean offset
+        surface = _even_subsample(surface, vcfg.max_surface_points)
+        tau = agreement_threshold(X_cam, vcfg.tau_rel, vcfg.tau_min)
+        X_ver = _even_subsample(X_cam, vcfg.max_observed_points)
+        step = 4 // vcfg.turns
         first: AlignmentResult | None = None
         chosen: AlignmentResult | None = None
         tried = []
         for v in ranked[:n_try]:
-            res = self._fit_view(v, views, desc, q_all, lifted.X_cam, timer, dict(diag))
+            res = self._fit_view(v, views, desc, q_all, X_cam, timer, dict(diag))
             first = first or res
-            agree = None
-            if res.status == "ok" and res.T_cam_from_cad is not None:
-                agree = surface_agreement(lifted.X_cam, surface, res.T_cam_from_cad, tau)
-                # the better-scored view's pose stands unless another explains clearly more points
-                if chosen is None or agree > chosen.diagnostics["agreement"] + cfg.verify.margin:
-                    res.diagnostics["agreement"] = agree
-                    chosen = res
-            tried.append({"view": int(v), "status": res.status, "agreement": agree})
+            if res.status != "ok" or res.T_cam_from_cad is None:
+                tried.append({"view": int(v), "status": res.status, "agreement": None})
+                timer.lap("verify")
+                continue
+            for k in range(0, 4, step):
+                T = turned_pose(res.T_cam_from_cad, k, lo, hi)
+                if vcfg.refine_iters > 0:
+                    T = refine_translation(X_ver, surface, T, tau, vcfg.refine_iters)
+                agree = surface_agreement(X_ver, surface, T, tau)
+                score = agree
+                violation = None
+                if vcfg.free_space_weight > 0:
+                    violation = free_space_violation(obs.depth, obs.camera, surface, T, tau)
+                    score -= vcfg.free_space_weight * violation
+                tried.append({"view": int(v), "status": res.status, "turn_deg": 90 * k, "agreement": agree,
+                              "free_space": violation, "score": score})
+                # the better-scored view's pose stands unless another explains clearly more
+                if chosen is None or score > chosen.diagnostics["verify_score"] + vcfg.margin:
+                    chosen = dataclasses.replace(res, T_cam_from_cad=T, diagnostics=dict(res.diagnostics))
+                    chosen.diagnostics.update({"agreement": agree, "verify_score": score, "turn_deg": 90 * k})
             timer.lap("verify")
         out = chosen if chosen is not None else first
         assert out is not None

@@ -205,7 +205,7 @@ class Correspondences:
 
 
 STATUSES = ("ok", "insufficient_observation", "too_few_matches", "ransac_failed")
-TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "total")
+TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "verify", "total")
 
 
 @dataclasses.dataclass

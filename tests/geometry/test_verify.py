@@ -3,7 +3,13 @@ import pytest
 
 from sufleca.errors import InputError
 from sufleca.geometry.transforms import rotation_about_axis
-from sufleca.geometry.verify import agreement_threshold, surface_agreement
+from sufleca.geometry.verify import (
+    agreement_threshold,
+    free_space_violation,
+    refine_translation,
+    surface_agreement,
+    turned_pose,
+)
 from sufleca.types import Transform9D
 
 
@@ -42,3 +48,76 @@ def test_nan_samples_are_ignored_and_bad_input_fails():
         surface_agreement(X, P, Transform9D.identity(), 0.0)
     with pytest.raises(InputError, match="X_cam"):
         agreement_threshold(np.zeros((0, 3)), 0.1, 0.02)
+
+
+def _box_surface(rng, lo, hi, n=3000):
+    """Samples (n,3) on the faces of the box [lo, hi]."""
+    P = rng.uniform(lo, hi, (n, 3))
+    axis = rng.integers(0, 3, n)
+    side = rng.integers(0, 2, n)
+    P[np.arange(n), axis] = np.where(side == 1, np.asarray(hi)[axis], np.asarray(lo)[axis])
+    return P
+
+
+def test_turned_pose_keeps_the_posed_box_and_turns_about_up():
+    lo, hi = np.array([-0.4, 0.0, -0.2]), np.array([0.4, 0.9, 0.2])
+    T = Transform9D(_rot_y(0.3), np.array([0.2, 0.1, 3.0]), np.array([1.2, 1.0, 0.8]))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    box = T.apply(corners)
+    for k in range(4):
+        Tk = turned_pose(T, k, lo, hi)
+        # the same region of the camera frame: the posed corners are the same set
+        d = np.linalg.norm(Tk.apply(corners)[:, None] - box[None], axis=2)
+        assert d.min(axis=1).max() < 1e-9
+        # the CAD's up axis stays the camera-frame up of the pose; the front turns by 90 k degrees
+        assert np.allclose(Tk.R[:, 1], T.R[:, 1])
+        c = np.clip(Tk.R[:, 2] @ T.R[:, 2], -1, 1)
+        assert np.degrees(np.arccos(c)) == pytest.approx([0, 90, 180, 90][k], abs=1e-6)
+    assert turned_pose(T, 4, lo, hi) is T
+    with pytest.raises(InputError, match="lo_cad"):
+        turned_pose(T, 1, hi, lo)
+
+
+def test_free_space_violation_separates_the_true_pose_from_a_pose_in_front():
+    from sufleca.types import Camera
+
+    rng = np.random.default_rng(1)
+    cam = Camera(fx=300.0, fy=300.0, cx=80.0, cy=60.0, width=160, height=120)
+    lo, hi = np.array([-0.3, -0.3, -0.3]), np.array([0.3, 0.3, 0.3])
+    P = _box_surface(rng, lo, hi, 4000)
+    T = Transform9D.rigid(np.eye(3), np.array([0.0, 0.0, 3.0]))
+    # the depth map of the scene: the box's front face at z = 2.7 in front of a wall at z = 5
+    v, u = np.mgrid[0:120, 0:160]
+    x, y = (u + 0.5 - cam.cx) / cam.fx, (v + 0.5 - cam.cy) / cam.fy
+    on_box = (np.abs(x * 2.7) <= 0.3) & (np.abs(y * 2.7) <= 0.3)
+    depth = np.where(on_box, 2.7, 5.0).astype(np.float32)
+    # (silhouette-edge samples can fall on background pixels: a few percent)
+    assert free_space_violation(depth, cam, P, T, 0.05) < 0.06
+    # the same box 0.5 m nearer the camera and 0.4 m to the side floats in seen-through space
+    moved = Transform9D.rigid(np.eye(3), np.array([0.4, 0.0, 2.5]))
+    assert free_space_violation(depth, cam, P, moved, 0.05) > 0.3
+    # invalid depth is not counted; bad input fails with the field's name
+    assert free_space_violation(np.zeros_like(depth), cam, P, moved, 0.05) == 0.0
+    with pytest.raises(InputError, match="depth"):
+        free_space_violation(depth[:10], cam, P, T, 0.05)
+    with pytest.raises(InputError, match="tau"):
+        free_space_violation(depth, cam, P, T, 0.0)
+
+
+def test_refine_translation_recovers_a_shift_and_keeps_rotation_and_scale():
+    rng = np.random.default_rng(2)
+    lo, hi = np.array([-0.4, 0.0, -0.25]), np.array([0.4, 0.8, 0.25])
+    P = _box_surface(rng, lo, hi, 6000)
+    T = Transform9D(_rot_y(0.5), np.array([0.1, -0.3, 2.8]), np.array([1.1, 0.9, 1.0]))
+    # a partial view: only the samples on the faces towards the camera (-z of the camera frame)
+    Q = T.apply(P)
+    normals_cam = Q - T.apply(((lo + hi) / 2)[None])
+    X = Q[(normals_cam[:, 2] < 0)] + rng.normal(0, 0.003, (int((normals_cam[:, 2] < 0).sum()), 3))
+    off = Transform9D(T.R, T.t + np.array([0.04, -0.03, 0.05]), T.s)
+    tau = agreement_threshold(X, 0.1, 0.02)
+    ref = refine_translation(X, P, off, tau, iters=20)
+    assert np.linalg.norm(ref.t - T.t) < 0.012 < np.linalg.norm(off.t - T.t)
+    assert np.array_equal(ref.R, off.R) and np.array_equal(ref.s, off.s)
+    assert surface_agreement(X, P, ref, tau) > surface_agreement(X, P, off, tau)
+    with pytest.raises(InputError, match="tau"):
+        refine_translation(X, P, off, 0.0)

@@ -21,8 +21,10 @@ Each instance is aligned with its own (GT or degraded) input mask, so there are 
 matching is one to one: the scene-level NMS of ``protocol`` is not needed here.
 
 Variants (:data:`VARIANTS`, METHOD §8's ablation): ``nn``, ``mutual_nn``, ``mutual_knn`` (matchers,
-geometric filter off), ``full`` (mutual k-NN + filter) on the model under test, and ``untrained``
-(the full method on an untrained encoder of the same architecture).
+geometric filter off), ``full`` (mutual k-NN + filter + our geometric verification, the default
+``AlignerConfig``) on the model under test, and ``untrained`` (the full method on an untrained
+encoder of the same architecture); ``paper`` (verification off: METHOD §5 as written),
+``verify_views`` and ``no_refine`` take the verification apart.
 """
 
 from __future__ import annotations
@@ -76,12 +78,14 @@ VARIANTS: dict[str, Variant] = {
                          description="mutual NN, no filter"),
     "mutual_knn": Variant("mutual_knn", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF},
                           description="mutual k-NN, no filter"),
-    "full": Variant("full", {}, description="mutual k-NN + geometric filter"),
+    "full": Variant("full", {}, description="mutual k-NN + geometric filter + verification"),
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
-    "full_verify3": Variant("full_verify3", {"verify": {"n_views": 3}},
-                            description="full method, 3 best views fitted, geometric verification"),
-    "full_fallback3": Variant("full_fallback3", {"verify": {"n_views": 3, "margin": 1.0}},
-                              description="full method, next best views only when a fit fails"),
+    "paper": Variant("paper", {"verify": {"enabled": False}},
+                     description="the paper's method as written: no geometric verification"),
+    "verify_views": Variant("verify_views", {"verify": {"turns": 1, "free_space_weight": 0.0, "refine_iters": 0}},
+                            description="full, verification by agreement over 3 views only"),
+    "no_refine": Variant("no_refine", {"verify": {"refine_iters": 0}},
+                         description="full without the translation refinement"),
 }
 
 
