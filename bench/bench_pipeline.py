@@ -1,7 +1,9 @@
 """Per-instance alignment time by stage on the demo scene, default model, warm render pools.
 
-Baseline in the same process: the release's RANSAC settings (7-point samples, no final refit,
-unweighted), everything else equal, so the ratio shows what our RANSAC costs or saves. The paper's
+Baselines in the same process: the release's RANSAC settings (7-point samples, no final refit,
+unweighted), everything else equal, so the ratio shows what our RANSAC costs or saves; and the
+paper's pipeline without our geometric verification (``verify.enabled: false``), so the ratio shows
+what the verification costs. The paper's
 per-stage times (RTX 5090 + Ryzen 9 9950X) are printed for reference only.
 
 Run: ``.venv/bin/python bench/bench_pipeline.py`` -> bench/results/pipeline.json
@@ -23,8 +25,9 @@ from sufleca.demo import DEMO_SEED, make_demo_frame
 from sufleca.eval.errors import pose_errors
 from sufleca.models.registry import load_featurizer
 from sufleca.pipeline import Aligner
+from sufleca.types import TIMING_KEYS
 
-STAGES = ("featurize", "render_select", "match", "filter", "ransac", "total")
+STAGES = TIMING_KEYS
 PAPER_MS = {"featurize": 86.6, "render_select": 43.1, "match+filter": 68.7, "ransac": 332.0, "total": 530.0}
 REPEATS = 3
 
@@ -60,6 +63,8 @@ def main() -> int:
         t0 = time.perf_counter()
         ours = run_variant("ours", ours_cfg, frame, meshes, model, Path(tmp))
         base = run_variant("release_ransac", release_cfg, frame, meshes, model, Path(tmp))
+        plain = run_variant("no_verify", AlignerConfig.from_dict({"verify": {"enabled": False}}), frame, meshes,
+                            model, Path(tmp))
         wall = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     ratio = {k: (ours["per_instance_ms"][k] / base["per_instance_ms"][k]
@@ -73,12 +78,16 @@ def main() -> int:
         print(f"{k:<14}{ours['per_instance_ms'][k]:>10.1f}{base['per_instance_ms'][k]:>16.1f}"
               f"{'-' if r is None else f'{r:.2f}':>8}{pr:>13}")
     print("(* the paper reports match + filter together)")
+    t_ours, t_plain = ours["per_instance_ms"]["total"], plain["per_instance_ms"]["total"]
+    print(f"without verification: {t_plain:.1f} ms per instance (ours / no_verify {t_ours / t_plain:.2f}x), "
+          f"correct {plain['n_correct']}/{plain['n_instances']}")
     print(f"correct: ours {ours['n_correct']}/{ours['n_instances']}, release RANSAC "
           f"{base['n_correct']}/{base['n_instances']}; peak RSS {peak_mb:.0f} MB; wall {wall:.0f} s")
     result = {"per_instance_ms": ours["per_instance_ms"], "peak_mb": peak_mb,
               "baseline_release_ransac_ms": base["per_instance_ms"], "ratio_ours_vs_release_ransac": ratio,
               "n_instances": ours["n_instances"], "repeats": REPEATS, "n_correct": ours["n_correct"],
-              "n_correct_release_ransac": base["n_correct"], "model": model.weights_hash, "scene_seed": DEMO_SEED,
+              "n_correct_release_ransac": base["n_correct"], "baseline_no_verify_ms": plain["per_instance_ms"],
+              "ratio_ours_vs_no_verify": t_ours / t_plain, "n_correct_no_verify": plain["n_correct"], "model": model.weights_hash, "scene_seed": DEMO_SEED,
               "paper_ms_rtx5090": PAPER_MS}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2))
