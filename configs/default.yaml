@@ -25,8 +25,8 @@ model:
   norm: batch
   noc_input: features
 object_renders: 16000
-symmetry_curriculum: [[0.25, 4], [0.45, 2]]
-epochs: 9
+symmetry_curriculum: [[0.15, 4], [0.3, 2]]
+epochs: 13
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 2.0e-3
