@@ -277,17 +277,19 @@ class VerifyConfig(ConfigBase):
     ``max_observed_points`` lifted points. A turned pose keeps the ``fit_score`` of the
     correspondence fit it came from (diagnostics ``turn_deg`` says which turn was kept).
 
-    The defaults were chosen on the synthetic benchmark (README, "Where this differs from the
-    paper"); ``n_views = 1, turns = 1, refine_iters = 0`` verifies nothing, as ``enabled = False``."""
+    The defaults (3 views, agreement only) were chosen on the synthetic benchmark (README, "Where
+    this differs from the paper"): with the shipped model the turns, the free-space term and the
+    ICP (the benchmark's ``turns`` variant) cost ~5x the time for no gain there. ``n_views = 1,
+    turns = 1, refine_iters = 0`` verifies nothing, as ``enabled = False``."""
 
     enabled: bool = True
     n_views: int = 3
     tau_rel: float = 0.1
     tau_min: float = 0.02
     margin: float = 0.05
-    turns: int = 2
-    free_space_weight: float = 1.0
-    refine_iters: int = 10
+    turns: int = 1
+    free_space_weight: float = 0.0
+    refine_iters: int = 0
     max_surface_points: int = 8192
     max_observed_points: int = 2048
 

@@ -242,14 +242,12 @@ def test_run_benchmark_writes_results(ds, tmp_path):
 
 
 def test_variants():
-    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "paper", "verify_views",
-                             "no_refine"]
+    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "paper", "turns"]
     full = VARIANTS["full"].aligner_config().verify
-    assert full.active and (full.n_views, full.turns, full.refine_iters) == (3, 2, 10) and full.free_space_weight > 0
+    assert full.active and (full.n_views, full.turns, full.free_space_weight, full.refine_iters) == (3, 1, 0.0, 0)
     assert not VARIANTS["paper"].aligner_config().verify.active
-    views = VARIANTS["verify_views"].aligner_config().verify
-    assert (views.n_views, views.turns, views.free_space_weight, views.refine_iters) == (3, 1, 0.0, 0)
-    assert VARIANTS["no_refine"].aligner_config().verify.refine_iters == 0
+    turns = VARIANTS["turns"].aligner_config().verify
+    assert (turns.n_views, turns.turns, turns.refine_iters) == (3, 2, 10) and turns.free_space_weight > 0
     assert VARIANTS["nn"].aligner_config().matcher.method == "nn"
     assert not VARIANTS["mutual_knn"].aligner_config().filter.enabled
     assert VARIANTS["full"].aligner_config().filter.enabled and VARIANTS["untrained"].features == "untrained"

@@ -21,10 +21,10 @@ Each instance is aligned with its own (GT or degraded) input mask, so there are 
 matching is one to one: the scene-level NMS of ``protocol`` is not needed here.
 
 Variants (:data:`VARIANTS`, METHOD §8's ablation): ``nn``, ``mutual_nn``, ``mutual_knn`` (matchers,
-geometric filter off), ``full`` (mutual k-NN + filter + our geometric verification, the default
-``AlignerConfig``) on the model under test, and ``untrained`` (the full method on an untrained
+geometric filter off), ``full`` (mutual k-NN + filter + our geometric verification over the
+3 best views, the default ``AlignerConfig``) on the model under test, and ``untrained`` (the full method on an untrained
 encoder of the same architecture); ``paper`` (verification off: METHOD §5 as written),
-``verify_views`` and ``no_refine`` take the verification apart.
+``turns`` adds the half-turn hypotheses, the free-space term and the translation ICP.
 """
 
 from __future__ import annotations
@@ -82,10 +82,8 @@ VARIANTS: dict[str, Variant] = {
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
     "paper": Variant("paper", {"verify": {"enabled": False}},
                      description="the paper's method as written: no geometric verification"),
-    "verify_views": Variant("verify_views", {"verify": {"turns": 1, "free_space_weight": 0.0, "refine_iters": 0}},
-                            description="full, verification by agreement over 3 views only"),
-    "no_refine": Variant("no_refine", {"verify": {"refine_iters": 0}},
-                         description="full without the translation refinement"),
+    "turns": Variant("turns", {"verify": {"turns": 2, "free_space_weight": 1.0, "refine_iters": 10}},
+                     description="full + half turns, free space, translation ICP"),
 }
 
 
