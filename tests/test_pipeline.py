@@ -184,8 +184,7 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     def turned_fit(self, view, views, *args, **kw):
         res = real(self, view, views, *args, **kw)
         if res.status == "ok":
-            surface = np.concatenate([v[1] for v in views])
-            surface = surface[np.isfinite(surface).all(axis=1)]
+            surface = self.pool_for(mesh).surface_cad
             res.T_cam_from_cad = turned_pose(res.T_cam_from_cad, 2, surface.min(axis=0), surface.max(axis=0))
         return res
 

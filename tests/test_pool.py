@@ -256,3 +256,11 @@ def test_cli_pool_build_with_worker_processes(tmp_path, capsys):
     out = tmp_path / "pools"
     assert main(["pool", "build", *map(str, paths), "--out", str(out), "--model", "random", "--workers", "2"]) == 0
     _check_cli_output(out, paths, capsys.readouterr().out)
+
+
+def test_surface_is_every_views_valid_points_once(pool):
+    surface = pool.surface_cad
+    expected = np.concatenate([pool.view(v)[1] for v in range(pool.n_views)])
+    expected = expected[np.isfinite(expected).all(axis=1)]
+    assert surface.shape == expected.shape and len(surface) > 0 and np.array_equal(surface, expected)
+    assert pool.surface_cad is surface  # cached: the pipeline asks for it once per alignment

@@ -202,9 +202,9 @@ class Aligner:
         timer.lap("render_select")
         if not cfg.verify.active:
             return self._fit_view(best, views, desc, q_all, lifted.X_cam, timer, diag)
-        return self._verify(obs, best, view_scores, views, desc, q_all, lifted.X_cam, timer, diag)
+        return self._verify(obs, pool, best, view_scores, views, desc, q_all, lifted.X_cam, timer, diag)
 
-    def _verify(self, obs: Observation, best: int, view_scores: Sequence[float],
+    def _verify(self, obs: Observation, pool: RenderPool, best: int, view_scores: Sequence[float],
                 views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], desc: np.ndarray, q_all: np.ndarray,
                 X_cam: np.ndarray, timer: _Timer, diag: dict[str, Any]) -> AlignmentResult:
         """Fit the ``verify.n_views`` best views, try each pose's ``verify.turns`` turns about up, and
@@ -214,8 +214,7 @@ class Aligner:
         n_try = min(vcfg.n_views, len(views))
         # stable order: higher score first, ties by the lower index (the same V* as select_view)
         ranked = [best] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
-        surface = np.concatenate([v[1] for v in views])
-        surface = surface[np.isfinite(surface).all(axis=1)]
+        surface = pool.surface_cad
         lo, hi = surface.min(axis=0), surface.max(axis=0)
         # even subsamples: the scores are fractions, the refinement a mean offset
         surface = _even_subsample(surface, vcfg.max_surface_points)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -132,6 +133,13 @@ class RenderPool:
             raise InputError(f"render pool: view {v} outside [0, {self.n_views})")
         ns, nm = int(self.n_select[v]), int(self.n_match[v])
         return self.select_desc[v, :ns], self.match_xyz_cad[v, :nm], self.match_desc[v, :nm]
+
+    @functools.cached_property
+    def surface_cad(self) -> np.ndarray:
+        """The CAD surface as the pool saw it: every view's valid, finite ``match_xyz_cad`` rows (M,3)
+        float32, views in order (computed once per pool)."""
+        xyz = np.concatenate([self.match_xyz_cad[v, :int(self.n_match[v])] for v in range(self.n_views)])
+        return xyz[np.isfinite(xyz).all(axis=1)]
 
     def transform(self, v: int) -> Transform9D:
         """``T_cam_from_cad`` of view ``v``."""
