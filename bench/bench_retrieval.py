@@ -7,6 +7,10 @@ Scan2CAD categories. Queries: objects in synthetic test-split frames (``data.syn
 textured or coloured, anisotropically scaled, seen from ScanNet-like cameras; an object is a query
 when its degraded mask keeps at least 500 pixels. Truth: the CAD with the object's shape seed.
 
+Featuriser: the shipped model with the shipped retrieval head (``retrieval.head``; ``--head none``
+for the model alone); the model without the head and the training-free random projection are
+evaluated in the same run as baselines (``--peers``).
+
 Reported: top-1/5/10 over the whole library (no gate) and with the category gate (the paper's
 setup), median ms per query (featurise + search), the coarse search time through the index against
 numpy brute force over the same templates (same run), index build seconds per CAD. A scale section
@@ -50,29 +54,37 @@ from sufleca.retrieval import (
     search,
 )
 from sufleca.retrieval.ann import AnnIndex, brute_force
+from sufleca.retrieval.head import HeadFeaturizer, retrieval_featurizer
 from sufleca.retrieval.silhouette import SilhouetteFeaturizer
 
 MIN_MASK_PIXELS = 500
 
 
-def pick_featurizer(spec: str):
+def pick_featurizer(spec: str, head: str = "none"):
     """(featuriser, name, note). "auto": the shipped trained model when it loads, else the
-    training-free silhouette baseline; "silhouette"; anything else goes to ``load_featurizer``."""
+    training-free silhouette baseline; "silhouette"; anything else goes to ``load_featurizer``.
+    ``head`` (``retrieval.head.retrieval_featurizer``): "auto" adds the shipped retrieval head when
+    it fits the model, "none" none, or a head file."""
     if spec == "silhouette":
-        return SilhouetteFeaturizer(), "silhouette", None
-    if spec != "auto":
-        return load_featurizer(spec), spec, None
-    try:
-        return load_featurizer("default"), "default", None
-    except (SuflecaError, FileNotFoundError) as exc:
-        note = (f"trained default model unavailable ({str(exc).splitlines()[0]}); used the training-free "
-                f"silhouette baseline")
-        return SilhouetteFeaturizer(), "silhouette", note
+        feat, name, note = SilhouetteFeaturizer(), "silhouette", None
+    elif spec != "auto":
+        feat, name, note = load_featurizer(spec), spec, None
+    else:
+        try:
+            feat, name, note = load_featurizer("default"), "default", None
+        except (SuflecaError, FileNotFoundError) as exc:
+            note = (f"trained default model unavailable ({str(exc).splitlines()[0]}); used the training-free "
+                    f"silhouette baseline")
+            feat, name = SilhouetteFeaturizer(), "silhouette"
+    with_head = retrieval_featurizer(feat, head)
+    if isinstance(with_head, HeadFeaturizer):
+        return with_head, f"{name}+head", note
+    return feat, name, note
 
 
-def make_queries(n_scenes: int, seed: int):
-    """Frames of test-split scenes -> list of (image, mask, category, cad_id, visible_fraction)."""
-    cfg = SceneConfig(seed_range=SPLITS["test"], n_views=1)
+def make_queries(n_scenes: int, seed: int, split: str = "test"):
+    """Frames of ``split`` scenes -> list of (image, mask, category, cad_id, visible_fraction)."""
+    cfg = SceneConfig(seed_range=SPLITS[split], n_views=1)
     renderer = Renderer(*cfg.image_size)
     vis = Renderer(cfg.image_size[0] // cfg.visibility_downscale, cfg.image_size[1] // cfg.visibility_downscale)
     degrade = DegradeConfig.preset("full")
@@ -94,9 +106,10 @@ def make_queries(n_scenes: int, seed: int):
     return queries, shapes
 
 
-def library_sources(shapes: dict[str, tuple[str, int]], per_category: int, seed: int) -> list[CadSource]:
+def library_sources(shapes: dict[str, tuple[str, int]], per_category: int, seed: int,
+                    split: str = "test") -> list[CadSource]:
     rng = np.random.default_rng([seed, 7])
-    lo, hi = SPLITS["test"]
+    lo, hi = SPLITS[split]
     chosen = dict(shapes)
     for cat in CATEGORIES:
         have = sum(1 for c, _ in chosen.values() if c == cat)
@@ -261,23 +274,29 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="auto", help="featuriser: auto (the shipped model, else the silhouette "
                     "baseline), silhouette, random, default, or a model file")
-    ap.add_argument("--peers", nargs="*", default=["random"], help="featurisers also evaluated (accuracy, speed)")
+    ap.add_argument("--head", default="auto", help="retrieval head on the model: auto (the shipped head when it "
+                    "fits), none, or a head file")
+    ap.add_argument("--peers", nargs="*", default=["nohead", "random"], help="featurisers also evaluated (accuracy, "
+                    "speed); nohead = the main model without its retrieval head")
     ap.add_argument("--scenes", type=int, default=48, help="query scenes (one frame each)")
     ap.add_argument("--per-category", type=int, default=24, help="minimum CADs per category in the library")
     ap.add_argument("--scale-templates", type=int, default=240_000, help="0 skips the scale section")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--split", default="test", choices=["test", "val"], help="shape seeds and scenes of this "
+                    "split (val: for choosing settings without looking at the test split)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "retrieval.json"))
     args = ap.parse_args(argv)
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
     t0 = time.perf_counter()
-    queries, shapes = make_queries(args.scenes, args.seed)
+    queries, shapes = make_queries(args.scenes, args.seed, args.split)
     t_scenes = time.perf_counter() - t0
-    sources = library_sources(shapes, args.per_category, args.seed)
+    sources = library_sources(shapes, args.per_category, args.seed, args.split)
     print(f"{len(queries)} queries from {args.scenes} frames ({t_scenes:.0f} s); library {len(sources)} CADs")
 
-    feat, name, note = pick_featurizer(args.model)
+    feat, name, note = pick_featurizer(args.model, args.head)
     result, q_pooled, index = evaluate(feat, name, note, queries, sources, full=True)
+    result["split"] = args.split
     result["machine"] = f"{platform.machine()} {os.cpu_count()} cores (shared), torch {torch.__version__}"
     if args.scale_templates > 0:
         print(f"scale: HNSW over {args.scale_templates} synthetic templates ...", flush=True)
@@ -292,13 +311,22 @@ def main(argv: list[str] | None = None) -> int:
     del index
     peers = {}
     for spec in args.peers:
-        if spec == name:
+        if spec == "nohead":
+            if not isinstance(feat, HeadFeaturizer):
+                continue
+            pf, pname, pnote = feat.base, name.removesuffix("+head"), note
+        elif spec == name:
             continue
-        pf, pname, pnote = pick_featurizer(spec)
+        else:
+            pf, pname, pnote = pick_featurizer(spec)
         keep = ("top1", "top5", "top10", "gated", "query_ms", "build_s_per_cad", "weights_hash", "featurizer_class")
         peers[pname] = {k: v for k, v in evaluate(pf, pname, pnote, queries, sources, full=False)[0].items()
                         if k in keep}
     result["peers"] = peers
+    print(f"\n{'featuriser':<22}{'top1':>7}{'top5':>7}{'top10':>7}{'gated5':>8}{'query ms':>10}{'x time':>8}")
+    for pname, r in [(name, result), *peers.items()]:
+        print(f"{pname:<22}{r['top1']:>7.3f}{r['top5']:>7.3f}{r['top10']:>7.3f}{r['gated']['top5']:>8.3f}"
+              f"{r['query_ms']:>10.1f}{r['query_ms'] / result['query_ms']:>8.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

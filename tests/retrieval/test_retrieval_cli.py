@@ -85,3 +85,47 @@ def test_cli_refuses_stale_index_and_bad_input(mesh_dir, tmp_path, capsys, synth
     assert "no nonzero pixel" in capsys.readouterr().err
     assert main(["index", "build", str(tmp_path / "nope"), "--out", str(tmp_path / "x.idx"), "--model", "random"]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_train_head_then_index_and_retrieve_with_it(mesh_dir, tmp_path, capsys, renderer_for):
+    renderer_for(140)  # skips without an OpenGL context
+    cfg = tmp_path / "head.yaml"
+    cfg.write_text("cads_per_category: 1\nqueries_per_cad: 1\nval_cads_per_category: 1\nval_queries_per_cad: 1\n"
+                   "scenes: 1\nval_scenes: 1\nscene_views: 1\nsteps: 4\neval_every: 2\nbatch_cads: 4\n"
+                   "head: {hidden: 16, layers: 1, out_dim: 8, position_freqs: 1}\n")
+    run = tmp_path / "run"
+    assert main(["index", "train-head", "--out", str(run), "--model", "random", "--config", str(cfg),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "val (pooled best view, " in out and (run / "head.pt").is_file()
+    hist = json.loads((run / "history.json").read_text())
+    assert hist["n_train_cads"] >= 9 and hist["history"]["steps"] == [2, 4]  # 9 object CADs + a scene's
+    assert hist["train_config"]["head"]["in_dim"] == 32  # taken from the model
+    icfg = tmp_path / "cfg.yaml"
+    icfg.write_text("templates:\n  views_per_ring: [8]\n  distance_factors: [1.0]\n")
+    idx = tmp_path / "lib.idx"
+    assert main(["index", "build", str(mesh_dir), "--out", str(idx), "--model", "random", "--head",
+                 str(run / "head.pt"), "--config", str(icfg), "--no-progress"]) == 0
+    capsys.readouterr()
+    index = load_index(idx)
+    assert index.dim == 8 and index.meta["featurizer"] == "HeadFeaturizer"
+    # the exact template render of bin_0, view 3, retrieves bin_0 with the head picked from the index
+    mesh = load_mesh(mesh_dir / "bin" / "bin_0.ply")
+    side = round(index.template_config.render_scale * index.input_size)
+    camera, poses, near, far = template_poses(mesh, index.template_config, side)
+    r = renderer_for(side).render(camera, [(mesh, poses[3])], background=index.template_config.background,
+                                  near=near, far=far, flat_color=index.template_config.shade_grey,
+                                  ambient=index.template_config.ambient)
+    Image.fromarray(r.rgb).save(tmp_path / "img.png")
+    Image.fromarray((r.instance > 0).astype(np.uint8) * 255).save(tmp_path / "mask.png")
+    argv = ["retrieve", "--image", str(tmp_path / "img.png"), "--mask", str(tmp_path / "mask.png"), "--index",
+            str(idx), "--model", "random", "--top", "2", "--out", str(tmp_path / "res"), "--head"]
+    assert main([*argv, str(run / "head.pt")]) == 0
+    capsys.readouterr()
+    top = json.loads((tmp_path / "res" / "retrieval.json").read_text())["hits"][0]
+    assert top["cad_id"] == "bin/bin_0" and top["best_view"] == 3 and top["score"] > 0.99
+    assert index.meta["head_path"] == str((run / "head.pt").resolve())
+    assert main([*argv, "auto"]) == 0  # auto: the head file the index records
+    assert main([*argv, "none"]) == 2  # without the head the index is stale: one line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "rebuild it" in err[-1]

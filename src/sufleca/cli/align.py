@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cad", default=None, help="CAD mesh (.obj .ply .off .stl .glb .gltf)")
     p.add_argument("--index", default=None, help="retrieval index: retrieve the CAD when --cad is not given")
     p.add_argument("--category", default=None, help="category gate for retrieval with --index")
+    p.add_argument("--head", default="auto", help="retrieval head with --index: auto (whatever the index was "
+                   "built with), none, or a head file")
     p.add_argument("--up-axis", default="+y", help="the CAD's up axis (default +y)")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
     p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
@@ -84,8 +86,12 @@ def run(args: argparse.Namespace) -> int:
         if args.index is None:
             raise InputError("--cad: give a CAD mesh, or --index to retrieve one")
         from ..retrieval import load_index, retrieve
+        from ..retrieval.head import featurizer_for_index
 
-        hits = retrieve(image, mask, load_index(args.index, model), model, category=args.category, top=5)
+        index = load_index(args.index)
+        r_model = featurizer_for_index(model, index.meta, args.head)
+        index.check_featurizer(r_model)
+        hits = retrieve(image, mask, index, r_model, category=args.category, top=5)
         if not hits:
             raise InputError(f"--index: no CAD in {args.index} matches (category {args.category!r})")
         if hits[0].mesh_path is None:

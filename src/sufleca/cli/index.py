@@ -25,11 +25,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--categories", default=None, help="JSON object mapping CAD id / file / folder -> category")
     b.add_argument("--config", default=None, help="YAML/JSON with 'templates' and/or 'index' overrides "
                    "(TemplateConfig, IndexConfig)")
+    b.add_argument("--head", default="auto", help="retrieval head: auto (the shipped head when it fits the "
+                   "model), none, or a head file (`sufleca index train-head`)")
     b.add_argument("--up-axis", default="+y", help="up axis of the meshes (default +y)")
     b.add_argument("--skip-invalid", action="store_true", help="record unreadable meshes and go on")
     b.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=run_build)
+    t = isub.add_parser("train-head", help="train a retrieval head on procedural CADs",
+                        description="Contrastive training of the per-patch retrieval head (retrieval.head_train) "
+                                    "on renders of procedural CADs; writes OUT/head.pt and OUT/history.json "
+                                    "(the featurised data is cached in OUT/*.npz and reused).")
+    t.add_argument("--out", required=True, help="run folder")
+    t.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
+    t.add_argument("--config", default=None, help="YAML/JSON of HeadTrainConfig overrides")
+    t.add_argument("--device", default="cpu", help="torch device for featurising the data")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.set_defaults(func=run_train_head)
     i = isub.add_parser("info", help="print what an index holds")
     i.add_argument("index", help="index folder")
     i.set_defaults(func=run_info)
@@ -57,13 +69,14 @@ def run_build(args: argparse.Namespace) -> int:
     from ..models.registry import load_featurizer
     from ..render.mesh import UP_AXES
     from ..retrieval import IndexConfig, TemplateConfig, build_index, discover_cads
+    from ..retrieval.head import retrieval_featurizer
 
     if args.up_axis not in UP_AXES:
         raise InputError(f"--up-axis: {args.up_axis!r} not in {sorted(UP_AXES)}")
     t_over, i_over = _read_overrides(args.config)
     tcfg, icfg = TemplateConfig.from_dict(t_over), IndexConfig.from_dict(i_over)
     sources = discover_cads(args.mesh_dirs, args.categories, up_axis=args.up_axis)
-    model = load_featurizer(args.model, device=args.device)
+    model = retrieval_featurizer(load_featurizer(args.model, device=args.device), args.head)
     index = build_index(sources, model, tcfg, icfg, out=args.out, progress=not args.no_progress,
                         skip_invalid=args.skip_invalid)
     cats = [c for c in index.categories if c is not None]
@@ -72,6 +85,46 @@ def run_build(args: argparse.Namespace) -> int:
           f"with {index.meta['featurizer']} {index.weights_hash[:12]} -> {args.out}")
     for s in index.skipped:
         print(f"skipped {s['cad_id']}: {s['reason']}")
+    return 0
+
+
+def run_train_head(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..models.registry import load_featurizer
+    from ..retrieval import IndexConfig, TemplateConfig
+    from ..retrieval.head import save_head
+    from ..retrieval.head_train import HeadTrainConfig, train_head, training_data
+
+    cfg = HeadTrainConfig()
+    if args.config is not None:
+        p = Path(args.config)
+        if not p.is_file():
+            raise InputError(f"--config: file not found: {p}")
+        import yaml
+
+        try:
+            over = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise InputError(f"--config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
+        if not isinstance(over, dict):
+            raise InputError(f"--config: {p} must hold a mapping of HeadTrainConfig fields")
+        cfg = HeadTrainConfig.from_dict(over)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    base = load_featurizer(args.model, device=args.device)
+    if cfg.head.in_dim != base.dim:
+        cfg = cfg.replace(head=cfg.head.replace(in_dim=int(base.dim)))
+    train, val = training_data(base, cfg, out, TemplateConfig(), IndexConfig(), not args.no_progress)
+    head, history = train_head(train, val, cfg, not args.no_progress)
+    meta = {"train_config": cfg.to_dict(), "history": history, "n_train_cads": len(train.cads),
+            "n_val_cads": len(val.cads), "base_featurizer": type(base).__name__}
+    path = save_head(head, out / "head.pt", base.weights_hash, meta)
+    (out / "history.json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"val (pooled best view, {len(val.cads)} CADs): top1 {history['best']['top1']:.3f} top5 "
+          f"{history['best']['top5']:.3f} at step {history['best_step']} (no head: top1 "
+          f"{history['baseline']['top1']:.3f} top5 {history['baseline']['top5']:.3f}); wrote {path}")
     return 0
 
 

@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--top", type=int, default=10, help="number of CADs to report (default 10)")
     p.add_argument("--coarse-k", type=int, default=None, help="coarse CAD-view hypotheses (default 100)")
     p.add_argument("--model", default=None, help="feature model name or path (must be the index's)")
+    p.add_argument("--head", default="auto", help="retrieval head: auto (whatever the index was built with), "
+                   "none, or a head file")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument("--out", default="retrieve_out", help="output folder (default retrieve_out)")
     p.set_defaults(func=run)
@@ -33,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from ..io import read_image, read_mask
     from ..models.registry import load_featurizer
     from ..retrieval import SearchConfig, describe_query, load_index, search
+    from ..retrieval.head import featurizer_for_index
 
     if args.top < 1:
         raise InputError(f"--top: must be >= 1, got {args.top}")
@@ -44,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
     if not mask.any():
         what = f"instance {args.instance}" if args.instance is not None else "nonzero pixel"
         raise InputError(f"mask: {args.mask} has no {what}")
-    model = load_featurizer(args.model, device=args.device)
-    index = load_index(args.index, model)
+    index = load_index(args.index)
+    model = featurizer_for_index(load_featurizer(args.model, device=args.device), index.meta, args.head)
+    index.check_featurizer(model)
     cfg = SearchConfig() if args.coarse_k is None else SearchConfig(coarse_k=args.coarse_k)
     t0 = time.perf_counter()
     query = describe_query(image, mask, index, model, cfg)

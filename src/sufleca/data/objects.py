@@ -73,9 +73,11 @@ class ObjectRenderConfig(ConfigBase):
 
 
 def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
-                         cfg: ObjectRenderConfig) -> types.SimpleNamespace:
+                         cfg: ObjectRenderConfig, shape: tuple[str, int] | None = None) -> types.SimpleNamespace:
     """One annotated render, as a frame-like namespace for ``train.crop_frame_object``.
 
+    shape: ``(category, shape seed)`` to render that object (with a random palette, drawn from
+    ``rng``) instead of drawing the category and seed from ``rng`` and the split.
     renderer: a ``render.Renderer`` of ``cfg.size`` x ``cfg.size``. Fields: rgb (S,S,3) uint8;
     noc (S,S,3) float32, NaN off the object and under occluders; masks / instance_gt (S,S) int32
     (1 = the object, visible and not occluded); camera, T_cam_from_cad (9D, with the random
@@ -84,12 +86,18 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
     lo, hi = SPLITS[split]
     S = cfg.size
     while True:
-        category = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
-        if cfg.shapes_per_category is None:
-            seed = int(rng.integers(lo, hi))
-        else:  # a fixed set of seeds spread over the split's range
-            seed = lo + (int(rng.integers(cfg.shapes_per_category)) * 7919) % (hi - lo)
-        obj = make_object(category, seed, textured=bool(rng.uniform() < cfg.textured_probability))
+        appearance = None
+        if shape is not None:
+            category, seed = shape[0], int(shape[1])
+            appearance = int(rng.integers(2**31))
+        else:
+            category = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
+            if cfg.shapes_per_category is None:
+                seed = int(rng.integers(lo, hi))
+            else:  # a fixed set of seeds spread over the split's range
+                seed = lo + (int(rng.integers(cfg.shapes_per_category)) * 7919) % (hi - lo)
+        obj = make_object(category, seed, appearance_seed=appearance,
+                          textured=bool(rng.uniform() < cfg.textured_probability))
         mesh = obj.mesh
         scale = rng.uniform(*cfg.scale_jitter, size=3)
         ell = float(np.max((mesh.bounds[1] - mesh.bounds[0]) * scale))

@@ -5,7 +5,8 @@ A CAD library is rendered from 48 grey template views per CAD (``templates``), e
 (``pooling``), and stored in a ``RetrievalIndex`` (``index``) with per-category nearest-neighbour
 partitions (``ann``). A masked image is matched coarsely against the pooled descriptors, the best
 CAD-view hypotheses are reranked by patch-level similarity, and the CADs are ranked by their best
-view (``search``)::
+view (``search``). An optional retrieval head (``head``, trained by ``head_train``) maps the feature
+model's descriptors to ones trained to tell CADs apart::
 
     from sufleca.retrieval import build_index, discover_cads, retrieve
     index = build_index(discover_cads(["meshes/"]), featurizer, out="library.idx")
@@ -13,6 +14,7 @@ view (``search``)::
 """
 
 from .ann import AnnIndex, brute_force
+from .head import HeadFeaturizer, RetrievalHead, RetrievalHeadConfig, load_head, retrieval_featurizer
 from .index import (
                     CadRecord,
                     CadSource,
@@ -37,8 +39,9 @@ from .silhouette import SilhouetteFeaturizer
 from .templates import TemplateConfig, object_crop, render_templates, template_directions, template_poses
 
 __all__ = [
-    "AnnIndex", "CadRecord", "CadSource", "IndexConfig", "QueryDescriptors", "RetrievalHit", "RetrievalIndex",
+    "AnnIndex", "CadRecord", "CadSource", "HeadFeaturizer", "IndexConfig", "QueryDescriptors", "RetrievalHead", "RetrievalHeadConfig",
+    "RetrievalHit", "RetrievalIndex",
     "SearchConfig", "SilhouetteFeaturizer", "TemplateConfig", "brute_force", "build_index", "describe_crops", "describe_query",
-    "discover_cads", "gem_pool", "load_index", "masked_patch_descriptors", "object_crop", "patch_coverage", "patch_similarity",
-    "render_templates", "retrieve", "search", "template_directions", "template_poses",
+    "discover_cads", "gem_pool", "load_head", "load_index", "masked_patch_descriptors", "object_crop", "patch_coverage", "patch_similarity",
+    "render_templates", "retrieval_featurizer", "retrieve", "search", "template_directions", "template_poses",
 ]

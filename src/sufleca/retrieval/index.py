@@ -180,22 +180,29 @@ def index_key(weights_hash: str, input_size: int, dim: int, template_config: Tem
 
 
 def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], config: IndexConfig,
-                   max_patches: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+                   max_patches: int | None = None, positions: bool = False) -> list[tuple[np.ndarray, ...]]:
     """Featurise object crops and extract (patch descriptors (n,D) float32, pooled (D,) float32) each.
 
     crops: (B,S,S,3) uint8 at the featuriser's input size; masks: B crop masks (any square size).
     ``max_patches`` defaults to ``config.max_patches``. An empty mask gives an (0,D) / zero pair.
+    ``positions`` adds a third entry: the patches' centres (n,2) float32 (x, y) in crop units,
+    in [-0.5, 0.5] (``head.patch_positions``).
     """
+    from .head import patch_positions
+
     cap = config.max_patches if max_patches is None else max_patches
-    out: list[tuple[np.ndarray, np.ndarray]] = []
+    out: list[tuple[np.ndarray, ...]] = []
     for b0 in range(0, len(crops), config.batch_size):
         with torch.no_grad():
             fmaps = featurizer.feature_maps(np.ascontiguousarray(crops[b0:b0 + config.batch_size]))
         fm = fmaps.detach().float().cpu().numpy()
         for j in range(fm.shape[0]):
-            desc, _ = masked_patch_descriptors(fm[j], masks[b0 + j], config.min_coverage, cap)
+            desc, rc = masked_patch_descriptors(fm[j], masks[b0 + j], config.min_coverage, cap)
             pooled = gem_pool(desc, config.pool_p) if desc.shape[0] else np.zeros(fm.shape[1], np.float32)
-            out.append((desc, pooled))
+            if positions:
+                out.append((desc, pooled, patch_positions(rc, fm.shape[2:])))
+            else:
+                out.append((desc, pooled))
     return out
 
 
@@ -455,6 +462,8 @@ class RetrievalIndex:
         if key != meta["key"]:
             raise StaleCacheError(f"retrieval index {str(root)!r}: its key {meta['key']} does not match its "
                                   f"recorded configs ({key}); rebuild it")
+        if manifest.get("head_path"):
+            meta["head_path"] = str(manifest["head_path"])
         meta["path"] = str(root)
         index = cls(meta=meta, cads=cads, ann=ann, skipped=manifest.get("skipped", []), patches=patches,
                     **arrays)
@@ -591,6 +600,8 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
                 "input_size": size, "dim": dim, "key": index_key(featurizer.weights_hash, size, dim, tcfg, icfg),
                 "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(),
                 "build_seconds": round(time.perf_counter() - t0, 3)}
+        if getattr(featurizer, "head_path", None):  # a retrieval head loaded from a file (retrieval.head)
+            meta["head_path"] = str(featurizer.head_path)
         if patches is None:  # streamed to tmp/patches.f16
             patches = np.memmap(tmp / "patches.f16", dtype=np.float16, mode="r", shape=(sink.n, dim)) \
                 if sink.n else np.zeros((0, dim), np.float16)
