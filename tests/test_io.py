@@ -47,3 +47,22 @@ def test_intrinsics_forms(tmp_path):
     (tmp_path / "k3.json").write_text(json.dumps({"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 320}))
     with pytest.raises(InputError, match="width=320"):
         parse_intrinsics(str(tmp_path / "k3.json"), 640, 480)
+
+
+def test_read_mapping_file_errors_name_the_file(tmp_path):
+    from sufleca.io import read_mapping_file
+
+    good = tmp_path / "c.yaml"
+    good.write_text("a: 1\nb: {c: [1, 2]}\n")
+    assert read_mapping_file(good, "--config") == {"a": 1, "b": {"c": [1, 2]}}
+    empty = tmp_path / "e.yaml"
+    empty.write_text("")
+    assert read_mapping_file(empty, "--config") == {}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\n")
+    lst = tmp_path / "list.yaml"
+    lst.write_text("- 1\n- 2\n")
+    for path, msg in ((tmp_path / "none.yaml", "file not found"), (bad, "not valid YAML"), (lst, "must hold a mapping")):
+        with pytest.raises(InputError, match=msg) as ei:
+            read_mapping_file(path, "--config")
+        assert str(ei.value).startswith("--config: ") and path.name in str(ei.value)

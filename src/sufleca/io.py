@@ -107,3 +107,20 @@ def parse_intrinsics(spec: str, width: int, height: int) -> Camera:
     except ValueError:
         raise InputError(f"intrinsics: {spec!r} holds a value that is not a number") from None
     return Camera(*vals, width, height)
+
+
+def read_mapping_file(path: str | Path, what: str) -> dict:
+    """The mapping in a YAML or JSON file; ``InputError`` naming ``what`` (e.g. "--config") and the
+    file when it is missing, unparsable or not a mapping. An empty file is an empty mapping."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what}: file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"{what}: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{what}: {p} must hold a mapping")
+    return data

@@ -41,17 +41,9 @@ def load_config_file(path: str | None):
 
     if path is None:
         return AlignerConfig()
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"config: file not found: {p}")
-    import yaml
+    from ..io import read_mapping_file
 
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise InputError(f"config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
-    if not isinstance(data, dict):
-        raise InputError(f"config: {p} must hold a mapping")
+    data = read_mapping_file(path, "config")
     return AlignerConfig.from_dict(data)
 
 

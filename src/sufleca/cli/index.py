@@ -51,17 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _read_overrides(path: str | None) -> tuple[dict, dict]:
     if path is None:
         return {}, {}
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"--config: file not found: {p}")
-    import yaml
+    from ..io import read_mapping_file
 
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise InputError(f"--config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
-    if not isinstance(data, dict) or set(data) - {"templates", "index"}:
-        raise InputError(f"--config: {p} must be a mapping with keys 'templates' and/or 'index'")
+    data = read_mapping_file(path, "--config")
+    if set(data) - {"templates", "index"}:
+        raise InputError(f"--config: {path} must be a mapping with keys 'templates' and/or 'index'")
     return dict(data.get("templates") or {}), dict(data.get("index") or {})
 
 
@@ -91,25 +85,14 @@ def run_build(args: argparse.Namespace) -> int:
 def run_train_head(args: argparse.Namespace) -> int:
     import torch
 
+    from ..io import read_mapping_file
     from ..models.registry import load_featurizer
     from ..retrieval import IndexConfig, TemplateConfig
     from ..retrieval.head import save_head
     from ..retrieval.head_train import HeadTrainConfig, train_head, training_data
 
-    cfg = HeadTrainConfig()
-    if args.config is not None:
-        p = Path(args.config)
-        if not p.is_file():
-            raise InputError(f"--config: file not found: {p}")
-        import yaml
-
-        try:
-            over = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise InputError(f"--config: {p} is not valid YAML/JSON: {str(exc).splitlines()[0]}") from None
-        if not isinstance(over, dict):
-            raise InputError(f"--config: {p} must hold a mapping of HeadTrainConfig fields")
-        cfg = HeadTrainConfig.from_dict(over)
+    cfg = HeadTrainConfig() if args.config is None else \
+        HeadTrainConfig.from_dict(read_mapping_file(args.config, "--config"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)

@@ -221,10 +221,7 @@ def retrieval_featurizer(base: DenseFeaturizer, head: str | Path | None = "auto"
         p = default_head_path()
         if not p.is_file():
             return base
-        trained_on = read_head_file(p)["base_weights_hash"]
-        if trained_on != base.weights_hash:
-            print(f"sufleca: the shipped retrieval head fits feature model {trained_on}, not {base.weights_hash}: "
-                  f"retrieval uses the model's own descriptors", file=sys.stderr)
+        if read_head_file(p)["base_weights_hash"] != base.weights_hash:  # another model: its own descriptors
             return base
         return load_head(p, base)
     if head == "none":
