@@ -124,3 +124,32 @@ def read_mapping_file(path: str | Path, what: str) -> dict:
     if not isinstance(data, dict):
         raise InputError(f"{what}: {p} must hold a mapping")
     return data
+
+
+def save_torch_atomic(obj, path: str | Path) -> Path:
+    """``torch.save(obj)`` to ``path`` through a temporary sibling renamed into place (a reader never
+    sees a half-written file); creates the parent folder. Returns the path."""
+    import torch
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(p)
+    return p
+
+
+def load_torch_file(path: str | Path, what: str) -> object:
+    """``torch.load(path, weights_only=True)`` on the CPU, with one-line ``InputError``s naming
+    ``what`` (e.g. "model file") and the file when it is missing, refused or corrupt."""
+    import torch
+
+    from .models.encoders import TORCH_LOAD_ERRORS
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what} not found: {p}")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except TORCH_LOAD_ERRORS as exc:  # refused pickle or corrupt file
+        raise InputError(f"{what} {p}: cannot read ({type(exc).__name__}: {exc})") from None

@@ -43,8 +43,8 @@ from tqdm import tqdm
 from .config import ConfigBase, _check
 from .data.objects import ObjectRenderConfig
 from .errors import ConfigError, InputError
+from .io import load_torch_file, save_torch_atomic
 from .models.base import crop_padded, images_to_tensor, square_crop_box
-from .models.encoders import TORCH_LOAD_ERRORS
 from .models.feature_model import FeatureModel, FeatureModelConfig, save_model
 from .models.noc_head import noc_expectation, noc_loss, symmetric_noc_error, symmetry_order
 
@@ -589,22 +589,13 @@ def save_checkpoint(path: str | Path, model: FeatureModel, optimizer: torch.opti
             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": int(step),
             "rng": _rng_state(), "train_config": json.dumps(cfg.to_dict(), sort_keys=True),
             "extra": json.dumps(dict(extra or {}), sort_keys=True)}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
+    save_torch_atomic(blob, path)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a training checkpoint (``weights_only=True``); ``extra`` decoded from JSON."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"checkpoint not found: {path}")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except TORCH_LOAD_ERRORS as exc:
-        raise InputError(f"checkpoint {path}: cannot read ({type(exc).__name__}: {exc})") from None
+    blob = load_torch_file(path, "checkpoint")
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"checkpoint {path}: not a {CHECKPOINT_FORMAT} file")
     blob["extra"] = json.loads(blob["extra"])

@@ -21,6 +21,18 @@ def mesh_dir(tmp_path_factory):
     return root
 
 
+def save_template_query(mesh_path, index, view, renderer_for, folder):
+    """Write folder/img.png and folder/mask.png: the mesh rendered exactly as the index's template ``view``."""
+    mesh = load_mesh(mesh_path)
+    tc = index.template_config
+    side = round(tc.render_scale * index.input_size)
+    camera, poses, near, far = template_poses(mesh, tc, side)
+    r = renderer_for(side).render(camera, [(mesh, poses[view])], background=tc.background, near=near, far=far,
+                                  flat_color=tc.shade_grey, ambient=tc.ambient)
+    Image.fromarray(r.rgb).save(folder / "img.png")
+    Image.fromarray((r.instance > 0).astype(np.uint8) * 255).save(folder / "mask.png")
+
+
 def test_index_build_info_and_retrieve(mesh_dir, tmp_path, capsys, renderer_for):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text("templates:\n  views_per_ring: [8]\n  distance_factors: [1.0]\nindex:\n  pool_p: 2.0\n")
@@ -36,14 +48,7 @@ def test_index_build_info_and_retrieve(mesh_dir, tmp_path, capsys, renderer_for)
     assert index.index_config.pool_p == 2.0
 
     # query: the exact template render of display_1, view 5 (grey, template pose) -> itself, score 1
-    mesh = load_mesh(mesh_dir / "display" / "display_1.ply")
-    side = round(index.template_config.render_scale * index.input_size)
-    camera, poses, near, far = template_poses(mesh, index.template_config, side)
-    r = renderer_for(side).render(camera, [(mesh, poses[5])], background=index.template_config.background,
-                                  near=near, far=far, flat_color=index.template_config.shade_grey,
-                                  ambient=index.template_config.ambient)
-    Image.fromarray(r.rgb).save(tmp_path / "img.png")
-    Image.fromarray((r.instance > 0).astype(np.uint8) * 255).save(tmp_path / "mask.png")
+    save_template_query(mesh_dir / "display" / "display_1.ply", index, 5, renderer_for, tmp_path)
     res = tmp_path / "res"
     argv = ["retrieve", "--image", str(tmp_path / "img.png"), "--mask", str(tmp_path / "mask.png"), "--index",
             str(out), "--model", "random", "--top", "3", "--out", str(res)]
@@ -110,14 +115,7 @@ def test_train_head_then_index_and_retrieve_with_it(mesh_dir, tmp_path, capsys, 
     index = load_index(idx)
     assert index.dim == 8 and index.meta["featurizer"] == "HeadFeaturizer"
     # the exact template render of bin_0, view 3, retrieves bin_0 with the head picked from the index
-    mesh = load_mesh(mesh_dir / "bin" / "bin_0.ply")
-    side = round(index.template_config.render_scale * index.input_size)
-    camera, poses, near, far = template_poses(mesh, index.template_config, side)
-    r = renderer_for(side).render(camera, [(mesh, poses[3])], background=index.template_config.background,
-                                  near=near, far=far, flat_color=index.template_config.shade_grey,
-                                  ambient=index.template_config.ambient)
-    Image.fromarray(r.rgb).save(tmp_path / "img.png")
-    Image.fromarray((r.instance > 0).astype(np.uint8) * 255).save(tmp_path / "mask.png")
+    save_template_query(mesh_dir / "bin" / "bin_0.ply", index, 3, renderer_for, tmp_path)
     argv = ["retrieve", "--image", str(tmp_path / "img.png"), "--mask", str(tmp_path / "mask.png"), "--index",
             str(idx), "--model", "random", "--top", "2", "--out", str(tmp_path / "res"), "--head"]
     assert main([*argv, str(run / "head.pt")]) == 0

@@ -77,12 +77,10 @@ def run(args: argparse.Namespace) -> int:
     if args.cad is None:
         if args.index is None:
             raise InputError("--cad: give a CAD mesh, or --index to retrieve one")
-        from ..retrieval import load_index, retrieve
-        from ..retrieval.head import featurizer_for_index
+        from ..retrieval import retrieve
+        from ..retrieval.head import open_index
 
-        index = load_index(args.index)
-        r_model = featurizer_for_index(model, index.meta, args.head)
-        index.check_featurizer(r_model)
+        index, r_model = open_index(args.index, model, args.head)
         hits = retrieve(image, mask, index, r_model, category=args.category, top=5)
         if not hits:
             raise InputError(f"--index: no CAD in {args.index} matches (category {args.category!r})")

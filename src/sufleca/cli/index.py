@@ -83,8 +83,6 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_train_head(args: argparse.Namespace) -> int:
-    import torch
-
     from ..io import read_mapping_file
     from ..models.registry import load_featurizer
     from ..retrieval import IndexConfig, TemplateConfig
@@ -95,7 +93,6 @@ def run_train_head(args: argparse.Namespace) -> int:
         HeadTrainConfig.from_dict(read_mapping_file(args.config, "--config"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
     base = load_featurizer(args.model, device=args.device)
     if cfg.head.in_dim != base.dim:
         cfg = cfg.replace(head=cfg.head.replace(in_dim=int(base.dim)))

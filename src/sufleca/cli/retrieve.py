@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..io import read_image, read_mask
     from ..models.registry import load_featurizer
-    from ..retrieval import SearchConfig, describe_query, load_index, search
-    from ..retrieval.head import featurizer_for_index
+    from ..retrieval import SearchConfig, describe_query, search
+    from ..retrieval.head import open_index
 
     if args.top < 1:
         raise InputError(f"--top: must be >= 1, got {args.top}")
@@ -47,9 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if not mask.any():
         what = f"instance {args.instance}" if args.instance is not None else "nonzero pixel"
         raise InputError(f"mask: {args.mask} has no {what}")
-    index = load_index(args.index)
-    model = featurizer_for_index(load_featurizer(args.model, device=args.device), index.meta, args.head)
-    index.check_featurizer(model)
+    index, model = open_index(args.index, load_featurizer(args.model, device=args.device), args.head)
     cfg = SearchConfig() if args.coarse_k is None else SearchConfig(coarse_k=args.coarse_k)
     t0 = time.perf_counter()
     query = describe_query(image, mask, index, model, cfg)

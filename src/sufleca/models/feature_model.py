@@ -32,11 +32,11 @@ from torch import nn
 
 from ..config import ConfigBase, _check
 from ..errors import InputError
+from ..io import load_torch_file, save_torch_atomic
 from .base import DenseFeaturizer, images_to_tensor
 from .dpt import DPTHead
 from .encoders import (
     NORMS,
-    TORCH_LOAD_ERRORS,
     VIT_SPECS,
     SmallCNNEncoder,
     ViTEncoder,
@@ -220,23 +220,14 @@ def save_model(model: FeatureModel, path: str | Path, meta: Mapping[str, Any] | 
     h = model.weights_hash
     blob = {"format": FORMAT, "version": FORMAT_VERSION, "config": model.config.to_dict(),
             "state_dict": sd, "weights_hash": h, "meta": dict(meta or {})}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
+    save_torch_atomic(blob, path)
     return h
 
 
 def read_model_file(path: str | Path) -> dict[str, Any]:
     """The raw dict of a model file (``weights_only=True``), its format checked."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"model file not found: {path}")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except TORCH_LOAD_ERRORS as exc:  # refused pickle or corrupt file: one line naming it
-        raise InputError(f"model file {path}: cannot read ({type(exc).__name__}: {exc})") from None
+    blob = load_torch_file(path, "model file")
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise InputError(f"model file {path}: not a {FORMAT} file")
     if blob.get("version") != FORMAT_VERSION:

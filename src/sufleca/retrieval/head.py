@@ -34,8 +34,8 @@ from torch import nn
 
 from ..config import ConfigBase
 from ..errors import ConfigError, InputError, StaleCacheError
+from ..io import load_torch_file, save_torch_atomic
 from ..models.base import DenseFeaturizer
-from ..models.encoders import TORCH_LOAD_ERRORS
 
 FORMAT = "sufleca-retrieval-head"
 FORMAT_VERSION = 1
@@ -145,12 +145,12 @@ class HeadFeaturizer(DenseFeaturizer):
     def feature_maps(self, images: np.ndarray) -> torch.Tensor:
         with torch.no_grad():
             f = self.base.feature_maps(images)
-            h, w = f.shape[2:]
-            rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-            rc = torch.stack([rows.ravel(), cols.ravel()], 1).numpy()
-            pos = torch.from_numpy(patch_positions(rc, (h, w))).view(1, h, w, 2).to(f.device)
-            y = self.head(f.permute(0, 2, 3, 1), pos.expand(f.shape[0], h, w, 2))
-            return y.permute(0, 3, 1, 2).contiguous()
+            B, _, h, w = f.shape
+            pos = None
+            if self.head.config.position_freqs:  # each cell's own crop position
+                rc = np.argwhere(np.ones((h, w), dtype=bool))  # row-major (row, col)
+                pos = torch.from_numpy(patch_positions(rc, (h, w))).view(1, h, w, 2).to(f.device).expand(B, h, w, 2)
+            return self.head(f.permute(0, 2, 3, 1), pos).permute(0, 3, 1, 2).contiguous()
 
 
 def default_head_path() -> Path:
@@ -160,26 +160,16 @@ def default_head_path() -> Path:
 def save_head(head: RetrievalHead, path: str | Path, base_weights_hash: str,
               meta: Mapping[str, Any] | None = None) -> Path:
     """Write ``head`` (for the feature model of ``base_weights_hash``) to ``path`` (atomic)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": FORMAT, "version": FORMAT_VERSION, "config": head.config.to_dict(),
             "state_dict": {k: v.detach().cpu() for k, v in head.state_dict().items()},
             "base_weights_hash": str(base_weights_hash), "head_hash": head.digest(), "meta": dict(meta or {})}
-    tmp = p.with_name(p.name + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(p)
-    return p
+    return save_torch_atomic(blob, path)
 
 
 def read_head_file(path: str | Path) -> dict[str, Any]:
     """The checked contents of a head file (``InputError`` naming the file when it is not one)."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"retrieval head: file not found: {p}")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
-    except TORCH_LOAD_ERRORS as exc:  # refused pickle or corrupt file: one line naming it
-        raise InputError(f"retrieval head {p}: not a readable torch file ({type(exc).__name__})") from None
+    blob = load_torch_file(p, "retrieval head file")
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise InputError(f"retrieval head {p}: not a sufleca retrieval head (format {blob.get('format')!r})"
                          if isinstance(blob, dict) else f"retrieval head {p}: not a sufleca retrieval head")
@@ -188,13 +178,15 @@ def read_head_file(path: str | Path) -> dict[str, Any]:
     return blob
 
 
-def load_head(path: str | Path, base: DenseFeaturizer, quiet: bool = False) -> HeadFeaturizer:
+def load_head(path: str | Path, base: DenseFeaturizer, quiet: bool = False,
+              blob: Mapping[str, Any] | None = None) -> HeadFeaturizer:
     """The head in ``path`` on top of ``base``; ``StaleCacheError`` when it was trained on another model.
 
+    ``blob``: the file's contents when the caller has read them already (``read_head_file``).
     Prints one line to stderr naming the file and the hashes (loud weight loading) unless ``quiet``.
     """
     p = Path(path)
-    blob = read_head_file(p)
+    blob = read_head_file(p) if blob is None else blob
     if blob["base_weights_hash"] != base.weights_hash:
         raise StaleCacheError(f"retrieval head {p}: trained on feature model {blob['base_weights_hash']}, "
                               f"not on the loaded one ({base.weights_hash})")
@@ -221,9 +213,10 @@ def retrieval_featurizer(base: DenseFeaturizer, head: str | Path | None = "auto"
         p = default_head_path()
         if not p.is_file():
             return base
-        if read_head_file(p)["base_weights_hash"] != base.weights_hash:  # another model: its own descriptors
+        blob = read_head_file(p)
+        if blob["base_weights_hash"] != base.weights_hash:  # another model: its own descriptors
             return base
-        return load_head(p, base)
+        return load_head(p, base, blob=blob)
     if head == "none":
         return base
     return load_head(head, base)
@@ -244,3 +237,14 @@ def featurizer_for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], h
         if recorded and Path(recorded).is_file():
             return load_head(recorded, base)
     return retrieval_featurizer(base, head)
+
+
+def open_index(path: str | Path, base: DenseFeaturizer, head: str | Path | None = "auto"):
+    """``(index, featuriser)``: the retrieval index at ``path`` and the featuriser that reads it
+    (``featurizer_for_index``), checked against it (``StaleCacheError`` on a mismatch)."""
+    from .index import load_index
+
+    index = load_index(path)
+    feat = featurizer_for_index(base, index.meta, head)
+    index.check_featurizer(feat)
+    return index, feat

@@ -22,6 +22,7 @@ query among all validation CADs by best pooled view (the coarse search's ranking
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from functools import partial
@@ -86,27 +87,35 @@ class HeadTrainConfig(ConfigBase):
 
 @dataclasses.dataclass
 class PatchSets:
-    """Variable-size patch descriptor sets: ``patches`` (P,D) float16, set ``i`` is rows
-    ``start[i] : start[i] + count[i]``; ``pos`` (P,2) float16 each patch's crop position
-    (``head.patch_positions``); ``cad`` (S,) int64 the CAD row of each set."""
+    """Variable-size patch descriptor sets stored back to back: ``patches`` (P,D) float16, set ``i``
+    is the ``count[i]`` rows after the previous sets' (``start[i]``); ``pos`` (P,2) float16 each
+    patch's crop position (``head.patch_positions``); ``cad`` (S,) int64 the CAD row of each set."""
 
     patches: np.ndarray
     pos: np.ndarray
-    start: np.ndarray
     count: np.ndarray
     cad: np.ndarray
 
-    FIELDS = ("patches", "pos", "start", "count", "cad")
+    FIELDS = ("patches", "pos", "count", "cad")
+
+    @functools.cached_property
+    def start(self) -> np.ndarray:
+        """(S,) int64 first row of each set."""
+        return (np.cumsum(self.count) - self.count).astype(np.int64)
 
     @classmethod
     def from_lists(cls, sets: list[np.ndarray], cads: list[int], dim: int,
                    positions: list[np.ndarray] | None = None) -> PatchSets:
         """``positions`` None: every patch at the crop centre."""
         count = np.array([s.shape[0] for s in sets], dtype=np.int64)
-        start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64) if sets else np.zeros(0, np.int64)
         patches = np.concatenate(sets).astype(np.float16) if sets else np.zeros((0, dim), np.float16)
         pos = np.concatenate(positions).astype(np.float16) if positions else np.zeros((len(patches), 2), np.float16)
-        return cls(patches=patches, pos=pos, start=start, count=count, cad=np.asarray(cads, dtype=np.int64))
+        return cls(patches=patches, pos=pos, count=count, cad=np.asarray(cads, dtype=np.int64))
+
+    @classmethod
+    def concatenate(cls, sets: list[PatchSets]) -> PatchSets:
+        """The sets of ``sets`` one after another (CAD rows unchanged)."""
+        return cls(**{k: np.concatenate([getattr(ps, k) for ps in sets]) for k in cls.FIELDS})
 
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
         return {f"{prefix}_{k}": getattr(self, k) for k in self.FIELDS}
@@ -114,6 +123,26 @@ class PatchSets:
     @classmethod
     def from_arrays(cls, arrays: Any, prefix: str) -> PatchSets:
         return cls(**{k: np.asarray(arrays[f"{prefix}_{k}"]) for k in cls.FIELDS})
+
+
+class _SetCollector:
+    """Collects described crops (``describe_crops(..., positions=True)`` triples) per CAD row."""
+
+    def __init__(self) -> None:
+        self.desc: list[np.ndarray] = []
+        self.pos: list[np.ndarray] = []
+        self.cad: list[int] = []
+
+    def add(self, described: tuple[np.ndarray, np.ndarray, np.ndarray], row: int, skip_empty: bool = False) -> None:
+        d, _, xy = described
+        if skip_empty and not d.shape[0]:
+            return
+        self.desc.append(d)
+        self.pos.append(xy)
+        self.cad.append(row)
+
+    def build(self, dim: int) -> PatchSets:
+        return PatchSets.from_lists(self.desc, self.cad, dim, self.pos)
 
 
 @dataclasses.dataclass
@@ -169,7 +198,7 @@ def make_head_data(featurizer, cads: list[tuple[str, int]], queries_per_cad: int
     size = int(featurizer.input_size)
     side = round(tcfg.render_scale * size)
     r_t, r_q = Renderer(side, side), Renderer(rcfg.size, rcfg.size)
-    t_sets, t_pos, t_cad, q_sets, q_pos, q_cad = [], [], [], [], [], []
+    templates, queries = _SetCollector(), _SetCollector()
     it = enumerate(cads)
     if progress:
         from tqdm import tqdm
@@ -177,19 +206,13 @@ def make_head_data(featurizer, cads: list[tuple[str, int]], queries_per_cad: int
     for row, (cat, sd) in it:
         rng = np.random.default_rng([seed, row, sd])
         tset = render_templates(make_object(cat, sd).mesh, r_t, tcfg, size)
-        for d, _, xy in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
-            if d.shape[0]:
-                t_sets.append(d)
-                t_pos.append(xy)
-                t_cad.append(row)
+        for described in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
+            templates.add(described, row, skip_empty=True)
         crops, masks = query_crops(cat, sd, queries_per_cad, rng, r_q, size, tcfg, rcfg, split)
-        for d, _, xy in describe_crops(featurizer, crops, masks, icfg, max_patches=max_query_patches, positions=True):
-            q_sets.append(d)
-            q_pos.append(xy)
-            q_cad.append(row)
+        for described in describe_crops(featurizer, crops, masks, icfg, max_patches=max_query_patches, positions=True):
+            queries.add(described, row)
     dim = int(featurizer.dim)
-    return HeadData(cads=list(cads), templates=PatchSets.from_lists(t_sets, t_cad, dim, t_pos),
-                    queries=PatchSets.from_lists(q_sets, q_cad, dim, q_pos))
+    return HeadData(cads=list(cads), templates=templates.build(dim), queries=queries.build(dim))
 
 
 def scene_head_data(featurizer, split: str, n_scenes: int, seed: int, n_views: int = 3,
@@ -213,7 +236,7 @@ def scene_head_data(featurizer, split: str, n_scenes: int, seed: int, n_views: i
     r_vis = Renderer(scfg.image_size[0] // scfg.visibility_downscale, scfg.image_size[1] // scfg.visibility_downscale)
     degrade = DegradeConfig.preset("full")
     rows: dict[tuple[str, int], int] = {}
-    t_sets, t_pos, t_cad, q_sets, q_pos, q_cad = [], [], [], [], [], []
+    templates, queries = _SetCollector(), _SetCollector()
     it = range(n_scenes)
     if progress:
         from tqdm import tqdm
@@ -238,24 +261,18 @@ def scene_head_data(featurizer, split: str, n_scenes: int, seed: int, n_views: i
                 if shape not in rows:
                     rows[shape] = len(rows)
                     tset = render_templates(make_object(*shape).mesh, r_t, tcfg, size)
-                    for d, _, xy in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
-                        if d.shape[0]:
-                            t_sets.append(d)
-                            t_pos.append(xy)
-                            t_cad.append(rows[shape])
+                    for described in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
+                        templates.add(described, rows[shape], skip_empty=True)
                 crop, cm = object_crop(frame.rgb, m, size, tcfg.crop_margin, tcfg.background)
                 crops.append(crop)
                 masks.append(cm)
                 owners.append(rows[shape])
         if crops:
-            for (d, _, xy), row in zip(describe_crops(featurizer, np.stack(crops), masks, icfg,
-                                                      max_patches=max_query_patches, positions=True), owners):
-                q_sets.append(d)
-                q_pos.append(xy)
-                q_cad.append(row)
+            for described, row in zip(describe_crops(featurizer, np.stack(crops), masks, icfg,
+                                                     max_patches=max_query_patches, positions=True), owners):
+                queries.add(described, row)
     dim = int(featurizer.dim)
-    return HeadData(cads=list(rows), templates=PatchSets.from_lists(t_sets, t_cad, dim, t_pos),
-                    queries=PatchSets.from_lists(q_sets, q_cad, dim, q_pos))
+    return HeadData(cads=list(rows), templates=templates.build(dim), queries=queries.build(dim))
 
 
 def merge_head_data(parts: list[HeadData]) -> HeadData:
@@ -268,16 +285,7 @@ def merge_head_data(parts: list[HeadData]) -> HeadData:
         t.append(dataclasses.replace(part.templates, cad=part.templates.cad + off))
         q.append(dataclasses.replace(part.queries, cad=part.queries.cad + off))
 
-    def cat(sets: list[PatchSets]) -> PatchSets:
-        starts, total = [], 0
-        for ps in sets:
-            starts.append(ps.start + total)
-            total += ps.patches.shape[0]
-        return PatchSets(patches=np.concatenate([ps.patches for ps in sets]),
-                         pos=np.concatenate([ps.pos for ps in sets]), start=np.concatenate(starts),
-                         count=np.concatenate([ps.count for ps in sets]), cad=np.concatenate([ps.cad for ps in sets]))
-
-    return HeadData(cads=cads, templates=cat(t), queries=cat(q))
+    return HeadData(cads=cads, templates=PatchSets.concatenate(t), queries=PatchSets.concatenate(q))
 
 
 def _gather(sets: PatchSets, idx: np.ndarray, k: int, rng: np.random.Generator
@@ -302,15 +310,12 @@ def _pool(head: RetrievalHead, x: torch.Tensor, pos: torch.Tensor, seg: torch.Te
 def pooled_sets(head: RetrievalHead | None, sets: PatchSets, chunk: int = 65536) -> np.ndarray:
     """Masked-mean pooled (S, D') descriptors of every set, all patches (``head`` None: raw)."""
     out = np.zeros((len(sets.count), head.config.out_dim if head is not None else sets.patches.shape[1]), np.float32)
-    seg_all = np.repeat(np.arange(len(sets.count)), sets.count)
-    order = np.concatenate([np.arange(s, s + c) for s, c in zip(sets.start, sets.count)]) if len(sets.count) else \
-        np.zeros(0, np.int64)
+    seg_all = np.repeat(np.arange(len(sets.count)), sets.count)  # the sets lie back to back
     acc = torch.zeros(out.shape, dtype=torch.float32)
     with torch.no_grad():
-        for a in range(0, len(order), chunk):
-            rows = order[a:a + chunk]
-            x = torch.from_numpy(sets.patches[rows].astype(np.float32))
-            y = head(x, torch.from_numpy(sets.pos[rows].astype(np.float32))) if head is not None else x
+        for a in range(0, len(seg_all), chunk):
+            x = torch.from_numpy(sets.patches[a:a + chunk].astype(np.float32))
+            y = head(x, torch.from_numpy(sets.pos[a:a + chunk].astype(np.float32))) if head is not None else x
             acc.index_add_(0, torch.from_numpy(seg_all[a:a + chunk]), y)
     out[:] = torch.nn.functional.normalize(acc, dim=1).numpy()
     return out

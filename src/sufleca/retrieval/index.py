@@ -43,6 +43,7 @@ from ..config import ConfigBase
 from ..errors import ConfigError, InputError, StaleCacheError, SuflecaError
 from ..render.mesh import Mesh, load_mesh, mesh_hash
 from .ann import ANN_KINDS, AnnIndex, brute_force
+from .head import patch_positions
 from .pooling import gem_pool, masked_patch_descriptors
 from .templates import TemplateConfig, render_templates
 
@@ -188,8 +189,6 @@ def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], c
     ``positions`` adds a third entry: the patches' centres (n,2) float32 (x, y) in crop units,
     in [-0.5, 0.5] (``head.patch_positions``).
     """
-    from .head import patch_positions
-
     cap = config.max_patches if max_patches is None else max_patches
     out: list[tuple[np.ndarray, ...]] = []
     for b0 in range(0, len(crops), config.batch_size):
