@@ -55,7 +55,7 @@ def main() -> None:
     for name, r in rows.items():
         print(f"{name:22} {r['n_instances']:>5} {r['median_shift_m']:>15.3f} {r['frac_under_threshold']:>10.3f} "
               f"{r['frac_under_half_threshold']:>10.3f}")
-    result = {"data": str(args.data), "degrade": ds.info.get("degrade"), "threshold_m": args.threshold,
+    result = {"data": ds.make_command(), "degrade": ds.info.get("degrade"), "threshold_m": args.threshold,
               "rows": rows, "seconds": time.perf_counter() - t0}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

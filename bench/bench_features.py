@@ -70,7 +70,7 @@ def _measure(kind: str, threads: int, reps: int, val: str | None, queue: mp.Queu
                                    progress=False)
             r = evaluate_noc(noc_model, crops)
             row["val_noc_error"] = r["mean"]
-            row["val"] = dict(r, split=str(val), frames=len(ds), min_object_pixels=min_px)
+            row["val"] = dict(r, split=ds.make_command(), frames=len(ds), min_object_pixels=min_px)
         else:
             row["val_note"] = f"val split not found at {val}: run `sufleca data make --split val ...`"
     queue.put(row)

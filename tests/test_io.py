@@ -66,3 +66,40 @@ def test_read_mapping_file_errors_name_the_file(tmp_path):
         with pytest.raises(InputError, match=msg) as ei:
             read_mapping_file(path, "--config")
         assert str(ei.value).startswith("--config: ") and path.name in str(ei.value)
+
+
+def test_depth_units_are_checked(tmp_path):
+    from sufleca.io import check_depth_units
+
+    depth_m = np.full((20, 30), 2.5, np.float32)
+    mask = np.zeros((20, 30), bool)
+    mask[5:15, 5:20] = True
+    assert check_depth_units(depth_m, mask, "d.png", 1000.0) == pytest.approx(2.5)
+    # metres written to a uint16 PNG and read as millimetres: 2.5 m -> 2 -> 0.002 m
+    with pytest.raises(InputError, match=r"d\.png.*--depth-scale 1 .*--no-unit-check"):
+        check_depth_units(np.full_like(depth_m, 0.002), mask, "d.png", 1000.0)
+    # millimetres in a .npy read as metres: 2500 m
+    with pytest.raises(InputError, match="millimetres, pass --depth-scale 1000"):
+        check_depth_units(np.full_like(depth_m, 2500.0), mask, "d.npy", 1.0)
+    with pytest.raises(InputError, match="no valid pixel"):
+        check_depth_units(np.zeros_like(depth_m), mask, "d.png", 1000.0)
+
+
+def test_eight_bit_depth_is_refused_and_scales_default_per_format(tmp_path):
+    Image.fromarray(np.full((4, 5), 120, np.uint8)).save(tmp_path / "d8.png")
+    with pytest.raises(InputError, match=r"d8\.png is an 8-bit image"):
+        read_depth(tmp_path / "d8.png")
+    Image.fromarray(np.full((4, 5), 2500, np.uint16)).save(tmp_path / "d16.png")
+    assert read_depth(tmp_path / "d16.png")[0, 0] == pytest.approx(2.5)  # default: millimetres
+    np.save(tmp_path / "mm.npy", np.full((4, 5), 2500.0))
+    assert read_depth(tmp_path / "mm.npy")[0, 0] == pytest.approx(2500.0)  # default: metres as stored
+    assert read_depth(tmp_path / "mm.npy", 1000.0)[0, 0] == pytest.approx(2.5)
+
+
+def test_torch_file_errors_are_one_line(tmp_path):
+    from sufleca.io import load_torch_file
+
+    (tmp_path / "text.pt").write_text("not a torch file\n")
+    with pytest.raises(InputError) as exc:
+        load_torch_file(tmp_path / "text.pt", "model file")
+    assert "\n" not in str(exc.value) and "text.pt" in str(exc.value)

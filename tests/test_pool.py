@@ -264,3 +264,13 @@ def test_surface_is_every_views_valid_points_once(pool):
     expected = expected[np.isfinite(expected).all(axis=1)]
     assert surface.shape == expected.shape and len(surface) > 0 and np.array_equal(surface, expected)
     assert pool.surface_cad is surface  # cached: the pipeline asks for it once per alignment
+
+
+@pytest.mark.parametrize("factor", [1000.0, 0.004])
+def test_pool_of_a_cad_in_other_units_is_not_empty(featurizer, renderer, factor):
+    """near/far widen with the object: a CAD in millimetres (or a tiny one) still renders every view."""
+    pool = build_pool(coloured_box().scaled(factor), featurizer, CFG, renderer)
+    reference = build_pool(coloured_box(), featurizer, CFG, renderer)
+    assert (pool.n_match > 0).all()
+    if factor > 1:  # at this size the views' radius offset is negligible: every view as full as before
+        np.testing.assert_array_equal(pool.n_match, reference.n_match)

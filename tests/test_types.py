@@ -64,3 +64,21 @@ def test_result_json_fields():
     assert fail["R"] is None and fail["fit_score"] is None
     with pytest.raises(ValueError):
         AlignmentResult("weird")
+
+
+def test_result_json_is_strict_even_with_infinite_diagnostics():
+    """A view that sees nothing scores -inf: result.json must still be strict JSON (null there)."""
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    r = AlignmentResult("too_few_matches", fit_score=float("-inf"),
+                        diagnostics={"view_scores": [float("-inf"), 0.5, np.float32(0.25)],
+                                     "verify": [{"agreement": float("nan"), "view": np.int64(2)}],
+                                     "matrix": np.array([[1.0, np.inf]])})
+    data = json.loads(r.to_json(), parse_constant=refuse)
+    assert data["fit_score"] is None
+    assert data["diagnostics"]["view_scores"] == [None, 0.5, 0.25]
+    assert data["diagnostics"]["verify"] == [{"agreement": None, "view": 2}]
+    assert "matrix" not in data["diagnostics"]  # arrays stay in memory (lifted points, inliers)
+    assert data["uncertainty"] is None

@@ -15,6 +15,14 @@ from .errors import InputError
 from .types import Camera
 
 
+def first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message (PyTorch's and PIL's run to several)."""
+    for line in str(exc).splitlines():
+        if line.strip():
+            return line.strip()
+    return type(exc).__name__
+
+
 def _open_image(path: str | Path, what: str) -> Image.Image:
     p = Path(path)
     if not p.is_file():
@@ -23,7 +31,7 @@ def _open_image(path: str | Path, what: str) -> Image.Image:
         img = Image.open(p)
         img.load()
     except (UnidentifiedImageError, OSError) as exc:
-        raise InputError(f"{what}: cannot read image {p}: {exc}") from None
+        raise InputError(f"{what}: cannot read image {p}: {first_line(exc)}") from None
     return img
 
 
@@ -32,14 +40,24 @@ def read_image(path: str | Path) -> np.ndarray:
     return np.asarray(_open_image(path, "image").convert("RGB"), dtype=np.uint8)
 
 
-def read_depth(path: str | Path, depth_scale: float = 1000.0) -> np.ndarray:
+# Plausible range (m) of the median depth of an object's masked pixels: nearer than 10 cm or
+# farther than 20 m is taken as depth in the wrong units (an 8-bit image, metres without a scale).
+PLAUSIBLE_DEPTH_M = (0.1, 20.0)
+# Depth units per metre tried when suggesting a --depth-scale for implausible depth.
+_CANDIDATE_DEPTH_SCALES = ((1.0, "metres"), (10.0, "decimetres"), (100.0, "centimetres"),
+                           (1000.0, "millimetres"), (5000.0, "1/5000 m (TUM/Kinect)"), (10000.0, "0.1 mm"))
+
+
+def read_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray:
     """A depth map -> (H,W) float32 metres, 0 = invalid.
 
-    ``.npy``: metres as stored. Image files (16-bit PNG): values divided by ``depth_scale``
-    (1000 for millimetres). NaN, inf and negative values become 0.
+    The stored values are divided by ``depth_scale`` (units per metre); ``None`` takes 1000
+    (millimetres) for 16-bit images and 1 (metres) for ``.npy``. An image file must hold 16-bit
+    or float values: an 8-bit image cannot carry metric depth and is refused. NaN, inf and
+    negative values become 0.
     """
     p = Path(path)
-    if not (depth_scale > 0 and np.isfinite(depth_scale)):
+    if depth_scale is not None and not (depth_scale > 0 and np.isfinite(depth_scale)):
         raise InputError(f"--depth-scale: must be a positive number, got {depth_scale}")
     if p.suffix.lower() == ".npy":
         if not p.is_file():
@@ -47,16 +65,44 @@ def read_depth(path: str | Path, depth_scale: float = 1000.0) -> np.ndarray:
         try:
             d = np.load(p, allow_pickle=False)
         except (ValueError, OSError) as exc:
-            raise InputError(f"depth: cannot read {p}: {exc}") from None
-        d = np.asarray(d, dtype=np.float32)
+            raise InputError(f"depth: cannot read {p}: {first_line(exc)}") from None
+        if not (np.issubdtype(d.dtype, np.number) and not np.iscomplexobj(d)):
+            raise InputError(f"depth: {p} holds {d.dtype} values, not numbers")
+        d = np.asarray(d, dtype=np.float32) / float(depth_scale or 1.0)
     else:
         img = _open_image(p, "depth")
-        d = np.asarray(img, dtype=np.float32) / float(depth_scale)
+        if img.mode in ("1", "L", "P", "LA", "RGB", "RGBA", "CMYK", "YCbCr"):
+            raise InputError(f"depth: {p} is an 8-bit image (mode {img.mode}), which cannot hold metric depth: "
+                             "give a 16-bit PNG (with --depth-scale) or a .npy in metres")
+        d = np.asarray(img, dtype=np.float32) / float(depth_scale or 1000.0)
     if d.ndim == 3 and d.shape[2] == 1:
         d = d[..., 0]
     if d.ndim != 2:
         raise InputError(f"depth: {p} must hold one channel, got shape {d.shape}")
     return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
+
+def check_depth_units(depth_m: np.ndarray, mask: np.ndarray, source: str, depth_scale: float) -> float:
+    """Refuse depth whose masked median is outside ``PLAUSIBLE_DEPTH_M``; return the median (m).
+
+    depth_m: (H,W) metres as read with ``depth_scale`` units per metre; mask: (H,W) bool, with at
+    least one valid depth pixel. The ``InputError`` names the file, the median and the
+    ``--depth-scale`` that would put the median in range (when one of the common units does).
+    """
+    vals = depth_m[mask & (depth_m > 0)]
+    if vals.size == 0:
+        raise InputError(f"depth: {source} has no valid pixel inside the mask")
+    med = float(np.median(vals))
+    lo, hi = PLAUSIBLE_DEPTH_M
+    if lo <= med <= hi:
+        return med
+    raw = med * depth_scale  # the median in the file's own units
+    fits = [(s, name) for s, name in _CANDIDATE_DEPTH_SCALES if 0.3 <= raw / s <= 10.0 and s != depth_scale]
+    hint = (f"if it is stored in {fits[0][1]}, pass --depth-scale {fits[0][0]:g}" if fits
+            else "check its units and --depth-scale")
+    raise InputError(f"depth: {source}: median depth inside the mask is {med:.4g} m with --depth-scale "
+                     f"{depth_scale:g}, outside the plausible {lo:g}-{hi:g} m; {hint} "
+                     "(--no-unit-check to accept it)")
 
 
 def read_mask(path: str | Path, instance: int | None = None) -> np.ndarray:
@@ -144,12 +190,12 @@ def load_torch_file(path: str | Path, what: str) -> object:
     ``what`` (e.g. "model file") and the file when it is missing, refused or corrupt."""
     import torch
 
-    from .models.encoders import TORCH_LOAD_ERRORS
-
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{what} not found: {p}")
     try:
         return torch.load(p, map_location="cpu", weights_only=True)
-    except TORCH_LOAD_ERRORS as exc:  # refused pickle or corrupt file
-        raise InputError(f"{what} {p}: cannot read ({type(exc).__name__}: {exc})") from None
+    # the restricted unpickler fails on foreign bytes with whatever error it meets (IndexError,
+    # KeyError, UnpicklingError, ...): any failure here means the file is not a torch file we can read
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(f"{what} {p}: cannot read ({type(exc).__name__}: {first_line(exc)})") from None

@@ -25,7 +25,7 @@ import numpy as np
 from .config import AlignerConfig
 from .errors import InputError
 from .geometry.cleaning import lift_and_clean
-from .geometry.fit_score import fit_score
+from .geometry.fit_score import fit_score, pose_covariance
 from .geometry.sampling import fps
 from .geometry.verify import (
     agreement_threshold,
@@ -47,6 +47,17 @@ CadLike = Mesh | str | Path
 MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
 
 
+# The scale-range check allows this much slack beyond ransac.min_scale / max_scale: a partly
+# seen object spans less than its size, and the check is only there to catch wrong units.
+SCALE_SLACK = 2.0
+
+
+def observed_extent(X_cam: np.ndarray) -> float:
+    """Largest side (m) of the 2nd-98th percentile box of the lifted points (N,3), camera frame."""
+    lo, hi = np.percentile(X_cam, [2.0, 98.0], axis=0)
+    return float(np.max(hi - lo))
+
+
 def _even_subsample(X: np.ndarray, n: int) -> np.ndarray:
     """At most ``n`` rows of ``X``, evenly spaced (all of them when there are fewer)."""
     if len(X) <= n:
@@ -66,6 +77,14 @@ class _Timer:
         now = time.perf_counter()
         self.ms[name] = self.ms.get(name, 0.0) + (now - self._t0) * 1e3
         self._t0 = now
+
+    def exclude(self) -> float:
+        """Leave the time since the last lap out of every stage and the total; returns it (ms)."""
+        now = time.perf_counter()
+        skipped = now - self._t0
+        self._start += skipped
+        self._t0 = now
+        return skipped * 1e3
 
     def total(self) -> dict[str, float]:
         out = dict(self.ms)
@@ -163,11 +182,7 @@ class Aligner:
 
     def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
         cfg = self.config
-        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
-        t_pool = time.perf_counter()
-        pool = self.pools.get(mesh)
-        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled,
-                                "pool_ms": (time.perf_counter() - t_pool) * 1e3}
+        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
         timer = _Timer()
 
         # 1. lift masked depth and clean it
@@ -178,6 +193,19 @@ class Aligner:
             timer.lap("featurize")
             return self._fail(lifted.status, f"{lifted.n_mask_pixels} mask pixels, {len(lifted.X_cam)} "
                               "valid points after cleaning", timer, diag)
+        # the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in millimetres)
+        ratio = observed_extent(lifted.X_cam) / mesh.largest_extent
+        diag["scale_ratio"] = float(ratio)
+        if not (cfg.ransac.min_scale / SCALE_SLACK <= ratio <= cfg.ransac.max_scale * SCALE_SLACK):
+            timer.lap("featurize")
+            return self._fail("scale_out_of_range", f"the observed object spans {observed_extent(lifted.X_cam):.3g} m "
+                              f"but the CAD {mesh.largest_extent:.3g} units: a scale near {ratio:.3g} is outside "
+                              f"[{cfg.ransac.min_scale:g}, {cfg.ransac.max_scale:g}]; is the CAD in other units "
+                              "(millimetres: scale it by 0.001)?", timer, diag)
+        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
+        timer.lap("featurize")
+        pool = self.pools.get(mesh)
+        diag["pool_ms"] = timer.exclude()
         # 3. FPS: the first n_select of the FPS order are themselves an FPS of that size
         order = fps(lifted.X_cam, cfg.sampling.n_target, seed=cfg.sampling.seed)
         q_all = lifted.X_cam[order]
@@ -297,10 +325,11 @@ class Aligner:
         # 11. fit score over the inliers
         inl = np.asarray(rr.inliers, dtype=bool)
         score = fit_score(corr.p_cad[inl], corr.q_cam[inl], rr.T)
+        uncertainty = pose_covariance(corr.p_cad[inl], corr.q_cam[inl], rr.T)
         diag["correspondences"] = corr
         diag["inliers"] = inl
         diag["X_cam"] = X_cam
         timer.lap("ransac")
         return AlignmentResult("ok", rr.T, fit_score=float(score), view=int(best), n_correspondences=len(corr),
                                n_inliers=int(inl.sum()), timings_ms=timer.total(),
-                               config_hash=self.config_hash, diagnostics=diag)
+                               config_hash=self.config_hash, diagnostics=diag, uncertainty=uncertainty)

@@ -40,7 +40,7 @@ from .render.renderer import Renderer
 from .render.views import view_cameras
 from .types import Transform9D
 
-POOL_FORMAT_VERSION = 1
+POOL_FORMAT_VERSION = 2  # 2: near/far widened where they would clip the object (other units)
 # On disk (few members: each costs a zip entry and a header parse on load): "key" (JSON bytes),
 # "counts" (V,2) int32 (n_select, n_match), "desc" (V, n_sel + n_mat, D) float16 (selection rows
 # first), "match_xyz_cad" (V, n_mat, 3) float32, "T_cam_from_cad" (V,4,4) float64.
@@ -152,6 +152,21 @@ def _view_backgrounds(cfg: PoolConfig, n: int) -> np.ndarray:
     return np.random.default_rng(cfg.background_seed).integers(0, 256, (n, 3), dtype=np.uint8)
 
 
+def _clip_planes(mesh: Mesh, views, near: float, far: float) -> tuple[float, float]:
+    """The configured near/far planes, widened only where they would clip the object.
+
+    Every view camera sits at distance ``r`` from the box centre, so the object lies within
+    ``r ± ½·diagonal``; a very small or very large CAD (other units) would otherwise render empty.
+    """
+    r = min(float(np.linalg.norm(v.eye_cad - mesh.center)) for v in views)
+    half = 0.5 * float(np.linalg.norm(mesh.extents))
+    if r - half <= near:
+        near = max(0.5 * (r - half), 1e-4 * r) if r > half else 1e-4 * r
+    if r + half >= far:
+        far = 2.0 * (r + half)
+    return near, far
+
+
 def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None,
                renderer: Renderer | None = None) -> RenderPool:
     """Render ``mesh``'s views, sample FPS points on each visible surface and featurise them.
@@ -172,10 +187,11 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
     elif (renderer.width, renderer.height) != (size, size):
         raise InputError(f"build_pool: renderer is {renderer.width}x{renderer.height}, the views need {size}x{size}")
     backgrounds = _view_backgrounds(cfg, len(views))
+    near, far = _clip_planes(mesh, views, cfg.views.near, cfg.views.far)
     images, pixel_sets, xyz_sets = [], [], []
     for view, bg in zip(views, backgrounds):
         out = renderer.render(view.camera, [(mesh, view.T_cam_from_cad)], background=tuple(int(c) for c in bg),
-                              near=cfg.views.near, far=cfg.views.far)
+                              near=near, far=far)
         vs, us = np.nonzero(out.instance == 1)
         xyz = out.points_cad[vs, us].astype(np.float32)
         mat = fps(xyz, cfg.n_match_points, seed=cfg.background_seed)

@@ -204,7 +204,23 @@ class Correspondences:
         return cls(z3, z3.copy(), np.zeros(0), zi, zi.copy())
 
 
-STATUSES = ("ok", "insufficient_observation", "too_few_matches", "ransac_failed")
+def json_safe(value: Any) -> Any:
+    """``value`` with NumPy scalars/arrays as Python numbers/lists and NaN/±inf as ``None``, so that
+    strict JSON (``allow_nan=False``) can hold it; dicts, lists and tuples are converted deeply."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+STATUSES = ("ok", "insufficient_observation", "scale_out_of_range", "too_few_matches", "ransac_failed")
 TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "verify", "total")
 
 
@@ -215,8 +231,10 @@ class AlignmentResult:
     ``R``, ``t``, ``s`` are ``None`` unless status is "ok". ``fit_score`` is log det of the
     Fisher information of the fit (METHOD §5.11), ``None`` when undefined. ``diagnostics`` holds
     per-stage facts (matcher, filter, view scores, clique size, RANSAC iterations, ...); its
-    JSON-serialisable entries go to ``result.json``, arrays (correspondences, inliers, lifted
-    points) stay in memory for visualisation.
+    JSON-serialisable entries go to ``result.json`` (NaN/inf as null), arrays (correspondences,
+    inliers, lifted points) stay in memory for visualisation. ``uncertainty`` is the
+    ``PoseUncertainty`` (9x9 covariance and per-parameter standard deviations) of the
+    correspondence fit the pose came from, ``None`` when the fit failed or is degenerate.
     """
 
     status: str
@@ -229,6 +247,7 @@ class AlignmentResult:
     config_hash: str = ""
     message: str = ""
     diagnostics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    uncertainty: Any = None  # geometry.fit_score.PoseUncertainty of the correspondence fit, or None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -254,9 +273,10 @@ class AlignmentResult:
             "timings_ms": {k: float(self.timings_ms.get(k, 0.0)) for k in TIMING_KEYS},
             "config_hash": self.config_hash,
             "message": self.message,
-            "diagnostics": {k: v for k, v in self.diagnostics.items()
-                            if v is None or isinstance(v, (bool, int, float, str, list))},
+            "uncertainty": None if self.uncertainty is None else json_safe(self.uncertainty.to_dict()),
+            "diagnostics": {k: json_safe(v) for k, v in self.diagnostics.items()
+                            if v is None or isinstance(v, (bool, int, float, str, list, dict, np.generic))},
         }
 
     def to_json(self, **kw: Any) -> str:
-        return json.dumps(self.to_dict(), **kw)
+        return json.dumps(self.to_dict(), allow_nan=False, **kw)

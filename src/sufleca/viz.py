@@ -73,8 +73,11 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def export_scene(path: str | Path, points_cam: np.ndarray | None, objects: Sequence[tuple[Mesh, Transform9D]],
-                 point_colors: np.ndarray | None = None) -> None:
-    """Write a .glb with the target points (N,3) camera frame and each mesh posed by T_cam_from_cad."""
+                 point_colors: np.ndarray | None = None) -> bool:
+    """Write a .glb with the target points (N,3) camera frame and each mesh posed by T_cam_from_cad.
+
+    Returns False, writing nothing, when there are neither points nor objects (glTF cannot hold an
+    empty scene)."""
     import trimesh
 
     scene = trimesh.Scene()
@@ -90,4 +93,7 @@ def export_scene(path: str | Path, points_cam: np.ndarray | None, objects: Seque
         tm = trimesh.Trimesh(verts, mesh.faces, process=False,
                              vertex_colors=np.tile(col, (len(verts), 1)))
         scene.add_geometry(tm, geom_name=f"cad_{i}_{mesh.name}")
+    if not scene.geometry:
+        return False
     scene.export(str(path))
+    return True

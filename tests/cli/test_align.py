@@ -108,3 +108,94 @@ def test_align_with_index_retrieves_then_aligns(inputs, tmp_path):
     assert data["cad"] == data["retrieval"][0]["mesh_path"]
     missing = run_cli("align", *base_args(inputs, **{"--cad": None}), "--out", tmp_path / "o2")
     assert missing.returncode == 2 and "--index" in missing.stderr
+
+
+def _one_line_error(res, needle):
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], res.stderr
+
+
+def _hardening_inputs(d):
+    depth_m = np.load(d / "depth.npy")
+    Image.fromarray(np.clip(depth_m * 50, 0, 255).astype(np.uint8)).save(d / "depth8.png")
+    Image.fromarray(np.round(depth_m).astype(np.uint16)).save(d / "depth_metres_u16.png")
+    np.save(d / "depth_mm.npy", depth_m * 1000)
+    (d / "not_torch.pt").write_text("this is not a torch file\n")
+    (d / "a_file").write_text("x")
+    from sufleca.render.mesh import load_mesh
+
+    save_mesh(load_mesh(d / "chair.ply").scaled(1000.0), d / "chair_mm.ply")
+    return {
+        "8-bit depth": ({"--depth": d / "depth8.png"}, "8-bit"),
+        "metres in uint16": ({"--depth": d / "depth_metres_u16.png"}, "--depth-scale 1"),
+        "millimetres in npy": ({"--depth": d / "depth_mm.npy"}, "--depth-scale 1000"),
+        "CAD in millimetres": ({"--cad": d / "chair_mm.ply"}, "--cad-scale 0.001"),
+        "device banana": ({"--device": "banana"}, "banana"),
+        "model not a torch file": ({"--model": d / "not_torch.pt"}, "not_torch.pt"),
+        "out is a file": ({"--out": d / "a_file"}, "a_file"),
+    }
+
+
+@pytest.mark.parametrize("case", ["8-bit depth", "metres in uint16", "millimetres in npy", "CAD in millimetres",
+                                  "device banana", "model not a torch file", "out is a file"])
+def test_hardening_bad_input_exit_2_one_line(inputs, tmp_path, case):
+    over, needle = _hardening_inputs(inputs)[case]
+    over.setdefault("--out", tmp_path / "o")
+    res = run_cli("align", *base_args(inputs, **over))
+    _one_line_error(res, needle)
+    if case == "out is a file":  # refused before any work: no render pool was built for it
+        assert "wrote" not in res.stdout
+
+
+def test_cuda_on_a_cpu_build_is_one_line(inputs, tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the CPU-build refusal cannot be seen here")
+    res = run_cli("align", *base_args(inputs, **{"--device": "cuda"}), "--out", tmp_path / "o")
+    _one_line_error(res, "CUDA")
+
+
+def test_cad_scale_and_millimetre_depth_align(inputs, tmp_path):
+    """The hints of the refusals work: --cad-scale 0.001 and --depth-scale 1000 on .npy millimetres."""
+    over = {"--cad": inputs / "chair_mm.ply", "--depth": inputs / "depth_mm.npy", "--depth-scale": 1000}
+    _hardening_inputs(inputs)
+    res = run_cli("align", *base_args(inputs, **over), "--cad-scale", 0.001, "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert data["status"] not in ("insufficient_observation", "scale_out_of_range")
+    assert data["cad_scale"] == 0.001
+    assert data["diagnostics"]["scale_ratio"] == pytest.approx(1.0, rel=0.3)
+
+
+def test_failed_status_without_points_exit_0(inputs, tmp_path):
+    """A 9-pixel mask: insufficient_observation, exit 0, result.json and overlay written, no scene."""
+    mask = np.zeros((480, 640), np.uint8)
+    ys, xs = np.nonzero(np.asarray(Image.open(inputs / "mask.png")))
+    cy, cx = int(np.median(ys)), int(np.median(xs))
+    mask[cy - 1:cy + 2, cx - 1:cx + 2] = 1
+    Image.fromarray(mask).save(tmp_path / "tiny.png")
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "scene.glb").write_bytes(b"stale")
+    res = run_cli("align", *base_args(inputs, **{"--mask": tmp_path / "tiny.png"}), "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
+    data = json.loads((out / "result.json").read_text())
+    assert data["status"] == "insufficient_observation"
+    assert (out / "overlay.png").stat().st_size > 0
+    assert not (out / "scene.glb").exists()  # nothing to show; the stale file is gone
+    assert "nothing to show" in res.stdout
+
+
+def test_no_unit_check_gives_a_scale_status(inputs, tmp_path):
+    """With the check off, a CAD in millimetres is a failure status naming the units, not an error."""
+    _hardening_inputs(inputs)
+    res = run_cli("align", *base_args(inputs, **{"--cad": inputs / "chair_mm.ply"}), "--no-unit-check",
+                  "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert data["status"] == "scale_out_of_range"
+    assert "millimetres" in data["message"]

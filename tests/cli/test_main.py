@@ -37,3 +37,26 @@ def test_main_makes_openmp_wait_passively_unless_set(monkeypatch):
     monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
     main([])
     assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+def test_a_command_that_cannot_import_is_named(monkeypatch, capsys):
+    """A command whose dependency is missing is reported, never skipped silently."""
+    import importlib
+    import sys
+
+    monkeypatch.delitem(sys.modules, "sufleca.cli.eval", raising=False)
+    real_import_module = importlib.import_module
+
+    def fake_import_module(name, *a, **kw):
+        if name == "sufleca.cli.eval":
+            raise ImportError("No module named 'missing_dep'")
+        return real_import_module(name, *a, **kw)
+
+    monkeypatch.setattr(importlib, "import_module", fake_import_module)
+    text = build_parser().format_help()
+    err = capsys.readouterr().err
+    assert "'eval' unavailable" in err and "missing_dep" in err
+    assert "demo" in text
+    assert main(["eval", "scan2cad"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "eval" in err[0] and "missing_dep" in err[0]

@@ -8,6 +8,7 @@ from sufleca.cli import main
 from sufleca.data.dataset import Frame, FrameDataset, ObjectAnnotation, write_frame, write_info
 from sufleca.errors import InputError, StaleCacheError
 from sufleca.eval.benchmark import (
+    LADDERS,
     VARIANTS,
     export_predictions,
     gt_index,
@@ -242,7 +243,14 @@ def test_run_benchmark_writes_results(ds, tmp_path):
 
 
 def test_variants():
-    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "full", "untrained", "paper", "turns"]
+    assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "paper", "nn_verify", "mutual_nn_verify",
+                              "mutual_knn_verify", "full", "untrained", "turns"]
+    # the two ladders differ in verification only: no step of the paper's ladder verifies, every step
+    # of the other does, and step k of both has the same matcher and filter
+    for paper_step, verified_step in zip(*LADDERS.values()):
+        a, b = VARIANTS[paper_step].aligner_config(), VARIANTS[verified_step].aligner_config()
+        assert not a.verify.active and b.verify.active
+        assert a.matcher == b.matcher and a.filter == b.filter
     full = VARIANTS["full"].aligner_config().verify
     assert full.active and (full.n_views, full.turns, full.free_space_weight, full.refine_iters) == (3, 1, 0.0, 0)
     assert not VARIANTS["paper"].aligner_config().verify.active
@@ -267,14 +275,14 @@ def test_bench_synthetic_cli_with_an_injected_aligner(tmp_path, monkeypatch, cap
 
     monkeypatch.setattr(bench_cli, "make_aligner_factory", fake_factory)
     out, res = tmp_path / "out", tmp_path / "results"
-    rc = main(["bench", "synthetic", "--data", str(ds.root), "--variant", "full", "nn", "--limit", "4",
+    rc = main(["bench", "synthetic", "--data", str(ds.root), "--variant", "full", "nn", "paper", "--limit", "4",
                "--out", str(out), "--results", str(res), "--no-progress", "--model", "m.pt"])
     assert rc == 0
     assert seen == {"model": "m.pt", "pool_cache": str(out / "pools"), "seed": 0}
     text = capsys.readouterr().out
-    assert "Accuracy" in text and "Ablation" in text and "| full" in text
+    assert "Accuracy" in text and "Ablation ladder, paper" in text and "| full" in text
     summary = json.loads((res / "synthetic_val.json").read_text())
-    assert list(summary["variants"]) == ["full", "nn"] and summary["n_instances"] == 4
+    assert list(summary["variants"]) == ["full", "nn", "paper"] and summary["n_instances"] == 4
     assert summary["model"] == "m.pt"
     assert summary["variants"]["nn"]["inst_acc"] == 100.0
     assert (out / "accuracy_vs_threshold.png").is_file()

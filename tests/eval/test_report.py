@@ -46,3 +46,17 @@ def test_benchmark_tables_and_plot(tmp_path):
     assert ablation_table(v).splitlines()[2].split("|")[-2].strip() == "1"  # one failure
     png = plot_accuracy_curves({k: x["curves"] for k, x in v.items()}, tmp_path / "c.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_report_prints_both_ladders_in_order():
+    from sufleca.eval.report import benchmark_report
+
+    base = _summary()
+    v = {name: dict(base["nn"], description=name) for name in
+         ("paper", "nn", "full", "nn_verify", "mutual_knn")}  # deliberately out of ladder order
+    text = benchmark_report({"variants": v, "split": "test", "seed": 0, "n_instances": 4, "n_frames": 1})
+    paper = text.split("Ablation ladder, paper (no verification):")[1].split("Ablation ladder")[0]
+    rows = [ln.split("|")[1].strip() for ln in paper.strip().splitlines()[2:]]
+    assert rows == ["nn", "mutual_knn", "paper"]
+    verified = text.split("Ablation ladder, with verification:")[1]
+    assert [ln.split("|")[1].strip() for ln in verified.strip().splitlines()[2:]] == ["nn_verify", "full"]

@@ -1,6 +1,9 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sufleca.errors import InputError
 from sufleca.models import encoders
@@ -12,6 +15,7 @@ from sufleca.models.encoders import (
     convert_dinov2_state_dict,
     load_vit_weights,
     read_weights_file,
+    resize_position_embeddings,
     vit_from_hub,
 )
 
@@ -218,3 +222,99 @@ def test_paper_specs():
     for name in ("dune_vitb14_448", "dune_vits14_448"):
         assert s[name].image_size // s[name].patch_size == 32 and s[name].taps == (2, 5, 8, 11)
     assert np.all([sp.num_register_tokens == 4 for sp in s.values()])
+
+
+# --- position embeddings of a checkpoint trained at another resolution ---------------------------
+
+POS = "embeddings.position_embeddings"
+
+
+def _bicubic_reference(pos, g_dst, antialias):
+    """(1, 1+g^2, D) -> (1, 1+g_dst^2, D) written out here: cls row kept, the (D, g, g) grid resized."""
+    d, g = pos.shape[2], round((pos.shape[1] - 1) ** 0.5)
+    grid = pos[0, 1:].T.reshape(1, d, g, g)
+    out = F.interpolate(grid, size=(g_dst, g_dst), mode="bicubic", align_corners=False, antialias=antialias)
+    return torch.cat([pos[:, :1], out.reshape(1, d, g_dst * g_dst).transpose(1, 2)], dim=1)
+
+
+@pytest.mark.parametrize("keys", ["transformers", "original"])
+def test_larger_grid_checkpoint_loads_with_interpolated_pos_embed(tmp_path, capsys, keys):
+    big = _tiny(dataclasses.replace(TINY, image_size=84), seed=0)  # trained at 6x6 patches
+    small = _tiny(seed=1)  # 56 px: 4x4 patches
+    src = {k: v.contiguous() for k, v in big.vit.state_dict().items()}
+    assert src[POS].shape == (1, 37, 32) and small.vit.state_dict()[POS].shape == (1, 17, 32)
+    path = tmp_path / "big.pt"
+    torch.save(src if keys == "transformers" else _to_original_keys(src), path)
+    capsys.readouterr()
+    load_vit_weights(small, path)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err
+    assert "position embeddings interpolated from 6x6 to 4x4 patches" in err
+    got = small.vit.state_dict()
+    assert torch.equal(got[POS][:, 0], src[POS][:, 0])  # class token exactly kept
+    torch.testing.assert_close(got[POS], _bicubic_reference(src[POS], 4, antialias=True), rtol=0, atol=1e-6)
+    for k, v in src.items():  # everything else loaded as it is
+        if k != POS:
+            torch.testing.assert_close(got[k], v, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("kind", ["dinov2_reg", "dinov2"])
+def test_interpolated_checkpoint_matches_run_time_interpolation(capsys, kind):
+    """The resized model gives what transformers computes when it runs the 6x6 checkpoint on a
+    4x4-patch input (it interpolates at run time: antialiased with registers, plain without)."""
+    spec = ViTSpec(kind, 32, 12, 4, 14, 56, num_register_tokens=4)
+    big, small = _tiny(dataclasses.replace(spec, image_size=84), seed=0), _tiny(spec, seed=1)
+    load_vit_weights(small, big.vit.state_dict())
+    assert "from 6x6 to 4x4" in capsys.readouterr().err
+    x = torch.rand(1, 3, 56, 56)
+    torch.testing.assert_close(small(x)["last"], big(x)["last"], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("antialias", [False, True])
+def test_resize_position_embeddings_same_grid_is_identity(antialias):
+    torch.manual_seed(0)
+    pos = torch.randn(1, 1 + 7 * 7, 16)
+    out = resize_position_embeddings(pos, 7, antialias=antialias)
+    assert out.shape == pos.shape
+    torch.testing.assert_close(out, pos, rtol=0, atol=1e-6)
+    # the interpolation itself, forced, is the identity at scale 1 too
+    torch.testing.assert_close(_bicubic_reference(pos, 7, antialias), pos, rtol=0, atol=1e-6)
+
+
+def _ramp(g):
+    """(g*g, 3) field of three linear ramps over the unit square, sampled at the patch centres."""
+    u = (torch.arange(g, dtype=torch.float64) + 0.5) / g
+    yy, xx = torch.meshgrid(u, u, indexing="ij")
+    return torch.stack([xx, yy, 2 * xx - yy + 1], dim=-1).reshape(g * g, 3).float()
+
+
+@pytest.mark.parametrize("antialias", [False, True])
+@pytest.mark.parametrize("g_src,g_dst", [(37, 32), (6, 12)])
+def test_resize_position_embeddings_linear_ramp(antialias, g_src, g_dst):
+    cls = torch.tensor([[[5.0, -3.0, 0.25]]])
+    pos = torch.cat([cls, _ramp(g_src)[None]], dim=1)
+    out = resize_position_embeddings(pos, g_dst, antialias=antialias)
+    assert out.shape == (1, 1 + g_dst * g_dst, 3) and torch.equal(out[:, :1], cls)
+    err = (out[0, 1:] - _ramp(g_dst)).abs().reshape(g_dst, g_dst, 3)
+    # the sampled ramp's value changes by 1/g_src from patch to patch; bicubic keeps within 0.15 of
+    # that step wherever the stencil lies inside the grid, and within half a step at the borders
+    # (beyond the outer source centres the edge is replicated, not extrapolated)
+    c = (torch.arange(g_dst) + 0.5) / g_dst
+    inner = (c > 1.5 / g_src) & (c < 1 - 1.5 / g_src)
+    assert inner.sum() >= g_dst // 2
+    assert err[inner][:, inner].max() < 0.15 / g_src
+    assert err.max() < 0.5 / g_src
+
+
+def test_non_square_pos_embed_still_raises(capsys):
+    enc = _tiny()
+    for bad in (torch.zeros(1, 1 + 20, 32), torch.zeros(1, 1 + 25, 16)):  # 20 not square; D 16 != 32
+        sd = dict(enc.vit.state_dict())
+        sd[POS] = bad
+        with pytest.raises(InputError) as ei:
+            load_vit_weights(enc, sd)
+        msg = str(ei.value)
+        assert "\n" not in msg and f"shape mismatches: {POS} {tuple(bad.shape)} vs (1, 17, 32)" in msg
+    assert "interpolated" not in capsys.readouterr().err
+    with pytest.raises(InputError, match=f"{POS}: 21 tokens is not 1 class token"):
+        resize_position_embeddings(torch.zeros(1, 21, 8), 4)

@@ -224,3 +224,20 @@ def test_mesh_hash_tracks_geometry_colour_and_up_axis():
     assert mesh_hash(Mesh(moved, b.faces)) != h
     assert mesh_hash(Mesh(b.vertices, b.faces, vertex_colors=np.full((8, 3), 7, np.uint8))) != h
     assert mesh_hash(Mesh(b.vertices, b.faces, up_axis="+z")) != h
+
+
+def test_cad_units_check_names_the_scale():
+    import trimesh
+
+    from sufleca.render.mesh import check_cad_units
+
+    b = trimesh.creation.box((0.5, 0.8, 0.3))
+    mesh = Mesh(b.vertices, b.faces, name="box")
+    assert check_cad_units(mesh, "box.ply") == pytest.approx(0.8)
+    with pytest.raises(InputError, match=r"box\.ply.*800 units.*millimetres, pass --cad-scale 0\.001"):
+        check_cad_units(mesh.scaled(1000.0), "box.ply")
+    with pytest.raises(InputError, match="centimetres, pass --cad-scale 0.01"):
+        check_cad_units(mesh.scaled(100.0), "box.ply")
+    with pytest.raises(InputError, match="scale factor"):
+        mesh.scaled(-1.0)
+    np.testing.assert_allclose(mesh.scaled(2.0).extents, [1.0, 1.6, 0.6])

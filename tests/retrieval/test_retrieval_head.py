@@ -3,6 +3,8 @@ and the head training data built from procedural renders."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -76,9 +78,14 @@ def test_head_file_round_trip_and_refusals(base, tmp_path, capsys):
         load_head(tmp_path / "other.pt", base)
     with pytest.raises(InputError, match="file not found"):
         load_head(tmp_path / "missing.pt", base)
-    # auto: a base the shipped head was not trained on is used as is; "none" never adds a head
+    # auto: a base the shipped head was not trained on is used as is, with a note saying so;
+    # "none" never adds a head and says nothing
+    capsys.readouterr()
     assert retrieval_featurizer(base, "auto") is base
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "note" in err[0] and base.weights_hash in err[0]
     assert retrieval_featurizer(base, "none") is base
+    assert capsys.readouterr().err == ""
     assert retrieval_featurizer(base, path).weights_hash == ref.weights_hash
     assert featurizer_for_index(base, {"weights_hash": base.weights_hash}, "auto") is base
     assert featurizer_for_index(base, {"weights_hash": "ffff"}, path).weights_hash == ref.weights_hash
@@ -185,3 +192,11 @@ def test_patch_positions_and_a_position_head(base):
     r, c = 2, w - 1
     want = head(fb[:, r, c][None], torch.from_numpy(patch_positions(np.array([[r, c]]), (h, w))))[0]
     assert torch.allclose(fh[:, r, c], want, atol=1e-5)
+
+
+def test_index_records_the_shipped_head_without_a_machine_path():
+    from sufleca.retrieval.head import SHIPPED_HEAD, head_reference, resolve_head_reference
+
+    assert head_reference(default_head_path()) == SHIPPED_HEAD
+    assert resolve_head_reference(SHIPPED_HEAD) == default_head_path()
+    assert resolve_head_reference(head_reference("/elsewhere/head.pt")) == Path("/elsewhere/head.pt")

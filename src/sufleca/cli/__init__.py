@@ -26,10 +26,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name in COMMAND_MODULES if only is None else (only,):
         try:
             module = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__name__}.{name}":
-                continue  # a command not built yet
-            raise
+        except ImportError as exc:  # a dependency of that command is missing: say so, keep the others
+            if only is not None:
+                raise SuflecaError(f"command {name!r} cannot start: {exc}") from None
+            print(f"sufleca: command {name!r} unavailable: {exc}", file=sys.stderr)
+            continue
         module.register(sub)
     return parser
 
@@ -39,7 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     # tenfold (measured). Passive waiting unless the user chose otherwise; torch is imported later.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(argv[0] if argv and argv[0] in COMMAND_MODULES else None)
+    try:
+        parser = build_parser(argv[0] if argv and argv[0] in COMMAND_MODULES else None)
+    except SuflecaError as exc:
+        print(f"sufleca {argv[0]}: error: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

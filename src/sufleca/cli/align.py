@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "exit 2 on invalid input.")
     p.add_argument("--image", required=True, help="RGB image (PNG/JPEG)")
     p.add_argument("--depth", required=True, help="depth map: 16-bit PNG (see --depth-scale) or .npy in metres")
-    p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (default 1000: mm)")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="depth units per metre (default: 1000, millimetres, for a PNG; 1, metres, for .npy)")
     p.add_argument("--mask", required=True, help="mask PNG: nonzero = object, or an instance map with --instance")
     p.add_argument("--instance", type=int, default=None, help="instance id to take from the mask image")
     p.add_argument("--intrinsics", required=True, help="JSON file (fx, fy, cx, cy or K) or 'fx,fy,cx,cy'")
@@ -27,6 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--head", default="auto", help="retrieval head with --index: auto (whatever the index was "
                    "built with), none, or a head file")
     p.add_argument("--up-axis", default="+y", help="the CAD's up axis (default +y)")
+    p.add_argument("--cad-scale", type=float, default=1.0,
+                   help="multiply the CAD's coordinates by this to get metres (0.001 for a CAD in millimetres)")
+    p.add_argument("--no-unit-check", action="store_true",
+                   help="accept a masked median depth outside 0.1-20 m and a CAD extent outside 0.01-20 units")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
     p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
     p.add_argument("--pool-cache", default=None, help="render pool cache folder (default: user cache)")
@@ -48,10 +53,13 @@ def load_config_file(path: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io import parse_intrinsics, read_depth, read_image, read_mask
-    from ..render.mesh import load_mesh
-    from .outputs import write_alignment_outputs
+    from ..io import check_depth_units, parse_intrinsics, read_depth, read_image, read_mask
+    from ..models.registry import resolve_device
+    from ..render.mesh import check_cad_units, load_mesh
+    from .outputs import prepare_out_dir, write_alignment_outputs
 
+    out = prepare_out_dir(args.out)
+    resolve_device(args.device)
     image = read_image(args.image)
     H, W = image.shape[:2]
     depth = read_depth(args.depth, args.depth_scale)
@@ -66,6 +74,11 @@ def run(args: argparse.Namespace) -> int:
     camera = parse_intrinsics(args.intrinsics, W, H)
     if not np.any(depth[mask] > 0):
         raise InputError(f"depth: {args.depth} has no valid pixel inside the mask")
+    if not args.no_unit_check:
+        scale = args.depth_scale or (1.0 if Path(args.depth).suffix.lower() == ".npy" else 1000.0)
+        check_depth_units(depth, mask, args.depth, scale)
+    if not (np.isfinite(args.cad_scale) and args.cad_scale > 0):
+        raise InputError(f"--cad-scale: must be a positive number, got {args.cad_scale}")
     config = load_config_file(args.config)
 
     from ..models.registry import load_featurizer
@@ -91,19 +104,36 @@ def run(args: argparse.Namespace) -> int:
     else:
         cad_path = args.cad
     mesh = load_mesh(cad_path, up_axis=args.up_axis)
+    if args.cad_scale != 1.0:
+        mesh = mesh.scaled(args.cad_scale)
+    if not args.no_unit_check:
+        check_cad_units(mesh, str(cad_path))
     aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
     result = aligner.align(Observation(image, depth, mask, camera), mesh)
     payload = result.to_dict()
-    payload.update({"cad": str(cad_path), "image": str(args.image)})
+    payload.update({"cad": str(cad_path), "cad_scale": args.cad_scale, "image": str(args.image)})
     if retrieved is not None:
         payload["retrieval"] = retrieved
-    out = Path(args.out)
-    write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
-    t = payload["timings_ms"]
-    print(f"status {result.status}  view {result.view}  correspondences {result.n_correspondences}  "
-          f"inliers {result.n_inliers}  fit {payload['fit_score']}  {t['total']:.0f} ms")
+    written = write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
+    print(summary_line(result))
     if result.ok:
         T = result.T_cam_from_cad
         print("t (m)", np.round(T.t, 4).tolist(), " s", np.round(T.s, 4).tolist())
-    print(f"wrote {out / 'result.json'}, {out / 'overlay.png'}, {out / 'scene.glb'}")
+    elif result.message:
+        print(f"  {result.message}")
+    note = "" if any(p.name == "scene.glb" for p in written) else " (no scene.glb: nothing to show)"
+    print("wrote " + ", ".join(str(p) for p in written) + note)
     return 0
+
+
+def summary_line(result) -> str:
+    """The one-line summary ``sufleca align`` prints for a result."""
+    t = result.timings_ms.get("total", 0.0)
+    fit = "n/a" if result.fit_score is None or not np.isfinite(result.fit_score) else f"{result.fit_score:.2f}"
+    line = (f"status {result.status}  view {result.view}  correspondences {result.n_correspondences}  "
+            f"inliers {result.n_inliers}  fit {fit}  {t:.0f} ms")
+    unc = getattr(result, "uncertainty", None)
+    if unc is not None:
+        line += (f"  std rot {np.max(unc.rotation_deg):.1f} deg, t {np.max(unc.translation_cm):.1f} cm, "
+                 f"s {np.max(unc.scale_pct):.1f} %")
+    return line

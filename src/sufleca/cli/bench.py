@@ -33,6 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--on-stale", choices=ON_STALE, default="rebuild",
                    help="what to do with an export made with another config hash: rebuild (default) or error")
     s.add_argument("--seed", type=int, default=0, help="seed of the untrained variant's weights")
+    s.add_argument("--name", default=None,
+                   help="results file name synthetic_NAME.json (default: the dataset's split, e.g. test)")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=run)
 
@@ -49,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
                                    pool_cache=args.pool_cache or out / "pools", seed=args.seed)
     summary = run_benchmark(dataset, out, args.variant, limit=args.limit, aligner_factory=factory,
                             on_stale=args.on_stale, results_dir=args.results, progress=not args.no_progress,
-                            model_label=args.model or "default")
+                            model_label=args.model or "default", result_name=args.name)
     print(benchmark_report(summary))
-    split = summary["split"]
-    print(f"wrote {out / f'synthetic_{split}.json'} and {out / 'accuracy_vs_threshold.png'}"
-          + (f"; {Path(args.results) / f'synthetic_{split}.json'}" if args.results else ""))
+    name = f"synthetic_{args.name or summary['split']}.json"
+    print(f"wrote {out / name} and {out / 'accuracy_vs_threshold.png'}"
+          + (f"; {Path(args.results) / name}" if args.results else ""))
     return 0

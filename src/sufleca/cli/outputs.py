@@ -9,9 +9,30 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..render.mesh import Mesh
-from ..types import AlignmentResult, Camera
+from ..types import AlignmentResult, Camera, json_safe
 from ..viz import export_scene, overlay, save_png
+
+
+def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
+    """Create the output folder ``path`` before any work, or raise ``InputError`` in one line when it
+    names an existing file or cannot be created (read-only place, a file on the way)."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{flag}: {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{flag}: cannot create folder {out} ({exc.strerror or type(exc).__name__})") from None
+    return out
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """``payload`` as strict JSON (NaN/inf written as null), indented, through a temporary file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(json_safe(payload), indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
 
 
 def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, results: Sequence[AlignmentResult],
@@ -20,13 +41,15 @@ def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, re
     """Write ``result.json`` (``payload``), ``overlay.png`` and ``scene.glb`` into ``out_dir``.
 
     Only results with status "ok" are drawn. The scene holds every instance's lifted points
-    (coloured from the image) and the aligned CADs. Returns the written paths.
+    (coloured from the image) and the aligned CADs; when there is nothing to show (no instance got
+    as far as lifted points) no ``scene.glb`` is written and an older one in ``out_dir`` is
+    removed. Returns the written paths.
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
+    prepare_out_dir(out_dir)
     ok = [(m, r.T_cam_from_cad) for m, r in zip(meshes, results) if r.ok and r.T_cam_from_cad is not None]
     ok_labels = [lab for lab, r in zip(labels, results) if r.ok and r.T_cam_from_cad is not None]
     paths = [out_dir / "result.json", out_dir / "overlay.png", out_dir / "scene.glb"]
-    paths[0].write_text(json.dumps(payload, indent=2))
+    write_json(paths[0], payload)
     save_png(paths[1], overlay(image, camera, ok, labels=ok_labels, renderer=renderer))
     pts, cols = [], []
     for r in results:
@@ -37,6 +60,8 @@ def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, re
             uv[:, 0] = np.clip(uv[:, 0], 0, camera.width - 1)
             uv[:, 1] = np.clip(uv[:, 1], 0, camera.height - 1)
             cols.append(image[uv[:, 1], uv[:, 0]])
-    export_scene(paths[2], np.concatenate(pts) if pts else None, ok,
-                 point_colors=np.concatenate(cols) if cols else None)
+    if not export_scene(paths[2], np.concatenate(pts) if pts else None, ok,
+                        point_colors=np.concatenate(cols) if cols else None):
+        paths[2].unlink(missing_ok=True)
+        paths.pop()
     return paths

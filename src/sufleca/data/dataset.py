@@ -383,6 +383,23 @@ class FrameDataset(Sequence[Frame]):
     def frame_ids(self) -> tuple[str, ...]:
         return self._frame_ids
 
+    def make_command(self) -> str:
+        """The ``sufleca data make`` command that writes this dataset (its split, size, seed and
+        degradation as recorded in ``dataset.json``; ``--out`` left as ``DIR``): results record it
+        instead of this machine's path."""
+        info = self.info
+        counts = info.get("counts", {})
+        parts = [f"sufleca data make --split {info.get('split')} --n {len(self)} --seed {info.get('seed')}",
+                 f"--degrade {info.get('degrade', 'none')}"]
+        if info.get("inexact_cad"):
+            parts.append(f"--inexact-cad {info['inexact_cad']:g}")
+        if info.get("counterpart_probability"):
+            parts.append(f"--counterparts {info['counterpart_probability']:g}")
+        scenes = counts.get("scenes")
+        if scenes and len(self) != 3 * scenes and len(self) % scenes == 0:
+            parts.append(f"--views-per-scene {len(self) // scenes}")
+        return " ".join(parts + ["--out DIR"])
+
     def __len__(self) -> int:
         return len(self._frame_ids)
 

@@ -72,18 +72,34 @@ class Variant:
 
 
 _FILTER_OFF = {"enabled": False}
+_VERIFY_OFF = {"enabled": False}
 VARIANTS: dict[str, Variant] = {
-    "nn": Variant("nn", {"matcher": {"method": "nn"}, "filter": _FILTER_OFF}, description="NN, no filter"),
-    "mutual_nn": Variant("mutual_nn", {"matcher": {"method": "mutual_nn"}, "filter": _FILTER_OFF},
-                         description="mutual NN, no filter"),
-    "mutual_knn": Variant("mutual_knn", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF},
-                          description="mutual k-NN, no filter"),
-    "full": Variant("full", {}, description="mutual k-NN + geometric filter + verification"),
+    # the paper's ablation ladder (supplement C), all without our geometric verification
+    "nn": Variant("nn", {"matcher": {"method": "nn"}, "filter": _FILTER_OFF, "verify": _VERIFY_OFF},
+                  description="NN, no filter, no verification"),
+    "mutual_nn": Variant("mutual_nn", {"matcher": {"method": "mutual_nn"}, "filter": _FILTER_OFF,
+                                       "verify": _VERIFY_OFF}, description="mutual NN, no filter, no verification"),
+    "mutual_knn": Variant("mutual_knn", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF,
+                                         "verify": _VERIFY_OFF},
+                          description="mutual k-NN, no filter, no verification"),
+    "paper": Variant("paper", {"verify": _VERIFY_OFF},
+                     description="the paper's method as written: mutual k-NN + filter, no verification"),
+    # the same ladder with our verification (the default)
+    "nn_verify": Variant("nn_verify", {"matcher": {"method": "nn"}, "filter": _FILTER_OFF},
+                         description="NN, no filter + verification"),
+    "mutual_nn_verify": Variant("mutual_nn_verify", {"matcher": {"method": "mutual_nn"}, "filter": _FILTER_OFF},
+                                description="mutual NN, no filter + verification"),
+    "mutual_knn_verify": Variant("mutual_knn_verify", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF},
+                                 description="mutual k-NN, no filter + verification"),
+    "full": Variant("full", {}, description="mutual k-NN + filter + verification (the default)"),
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
-    "paper": Variant("paper", {"verify": {"enabled": False}},
-                     description="the paper's method as written: no geometric verification"),
     "turns": Variant("turns", {"verify": {"turns": 2, "free_space_weight": 1.0, "refine_iters": 10}},
                      description="full + half turns, free space, translation ICP"),
+}
+# The ablation ladders the report prints: each step adds one stage; the two differ only in verification.
+LADDERS: dict[str, tuple[str, ...]] = {
+    "paper (no verification)": ("nn", "mutual_nn", "mutual_knn", "paper"),
+    "with verification": ("nn_verify", "mutual_nn_verify", "mutual_knn_verify", "full"),
 }
 
 
@@ -387,7 +403,8 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
                   limit: int | None = None, aligner_factory: AlignerFactory | None = None,
                   accuracy: AccuracyConfig | None = None, on_stale: str = "rebuild",
                   results_dir: str | Path | None = None, progress: bool = True,
-                  plot: bool = True, model_label: str = "default") -> dict[str, Any]:
+                  plot: bool = True, model_label: str = "default",
+                  result_name: str | None = None) -> dict[str, Any]:
     """Export and score every variant on ``dataset`` (a ``data.dataset.FrameDataset``).
 
     ``model_label`` names the feature model under test in the summary (each variant also records
@@ -412,6 +429,7 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
     summary: dict[str, Any] = {"variants": {}, "n_instances": len(gt), "split": split,
                                "seed": dataset.info.get("seed"), "n_frames": len({g.frame_id for g in gt}),
                                "dataset": dataset_fingerprint(dataset), "limit": limit, "model": model_label,
+                               "data_command": _make_command(dataset),
                                "accuracy_config": acc.to_dict()}
     for v in chosen:
         aligner = factory(v)
@@ -424,7 +442,7 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
         summary["variants"][v.name] = {"description": v.description, "config": dict(v.config),
                                        "features": v.features, "weights_hash": weights, **scored}
     summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    name = f"synthetic_{split}.json"
+    name = f"synthetic_{result_name or split}.json"
     _write_json(out / name, summary)
     if results_dir is not None:
         _write_json(Path(results_dir) / name, summary)
@@ -432,6 +450,12 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
         report.plot_accuracy_curves({k: v["curves"] for k, v in summary["variants"].items()},
                                     out / "accuracy_vs_threshold.png", acc)
     return summary
+
+
+def _make_command(dataset: Any) -> str | None:
+    """The ``sufleca data make`` command of a ``FrameDataset`` (None for test doubles without one)."""
+    make = getattr(dataset, "make_command", None)
+    return make() if callable(make) else None
 
 
 def _write_json(path: Path, obj: Any) -> None:

@@ -87,10 +87,14 @@ def timing_table(variants: Mapping[str, Mapping[str, Any]]) -> str:
     return format_table(["variant", *[f"{k} ms" for k in TIMING_KEYS]], rows)
 
 
-def ablation_table(variants: Mapping[str, Mapping[str, Any]]) -> str:
-    """Rows: variants with their description; columns: cat., inst., failures."""
+def ablation_table(variants: Mapping[str, Mapping[str, Any]], names: Sequence[str] | None = None) -> str:
+    """Rows: variants (``names`` in that order, those present; default all) with their description;
+    columns: cat., inst., failures."""
     rows = []
-    for name, v in variants.items():
+    for name in names if names is not None else list(variants):
+        if name not in variants:
+            continue
+        v = variants[name]
         failed = sum(n for s, n in v.get("status_counts", {}).items() if s != "ok")
         rows.append([name, v.get("description", ""), v["cat_acc"], v["inst_acc"], failed])
     return format_table(["variant", "what", "cat.", "inst.", "failed"], rows)
@@ -105,7 +109,12 @@ def benchmark_report(summary: Mapping[str, Any]) -> str:
     parts = [head, "", "Accuracy (%, 20 cm / 20 deg / 20 %):", accuracy_table(v), "",
              "Median errors (failures count as infinite):", median_error_table(v), "",
              "Median per-instance time by stage (ms, aligned instances):", timing_table(v), "",
-             "Ablation:", ablation_table(v)]
+             "All variants:", ablation_table(v)]
+    from .benchmark import LADDERS
+
+    for title, names in LADDERS.items():
+        if sum(n in v for n in names) >= 2:
+            parts += ["", f"Ablation ladder, {title}:", ablation_table(v, names)]
     return "\n".join(parts)
 
 

@@ -8,7 +8,9 @@ Two families:
   passed through the final LayerNorm as DINOv2's ``get_intermediate_layers(norm=True)`` does, class
   and register tokens dropped, reshaped to (B, C, h, w). Weights come from a local file
   (``load_vit_weights``) or a hub when one is reachable (``vit_from_hub``); a missing or unexpected
-  key raises, listing them: weights are never silently random.
+  key raises, listing them: weights are never silently random. Position embeddings of a checkpoint
+  trained at another resolution (DINOv2/DUNE at 518 px: 37 x 37 patches) are resized bicubically to
+  the model's grid on load, with a line on stderr saying so.
 - ``SmallCNNEncoder``: a ResNet-style encoder (~1.4 M parameters) that trains from scratch on a CPU,
   taps at strides 4, 8, 16, 32.
 
@@ -19,8 +21,10 @@ and std), so callers never need to know the encoder's convention.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pickle
 import struct
+import sys
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -283,17 +287,77 @@ def read_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
     return obj
 
 
+POS_EMBED_KEY = "embeddings.position_embeddings"
+
+
+def square_grid(n_patches: int) -> int | None:
+    """g when ``n_patches == g * g`` (g >= 1), else None."""
+    g = math.isqrt(n_patches) if n_patches > 0 else 0
+    return g if g > 0 and g * g == n_patches else None
+
+
+def resize_position_embeddings(pos: torch.Tensor, grid_dst: int, *, antialias: bool = False) -> torch.Tensor:
+    """Resize learnt ViT position embeddings to another square patch grid.
+
+    pos: (1, 1 + g_src**2, D), the class token's embedding first, then the patches in row-major
+    order (DINOv2's ``pos_embed``; register tokens carry no position embedding). Returns
+    (1, 1 + grid_dst**2, D) in ``pos``'s dtype: the class-token row unchanged, the (D, g_src, g_src)
+    patch grid resampled to (D, grid_dst, grid_dst) with ``F.interpolate(mode="bicubic",
+    align_corners=False, antialias=antialias)`` in float32, as DINOv2 does at run time for an input
+    of another size (``antialias=True`` is what DINOv2 with registers uses). A size-preserving
+    resize gives ``pos``'s values back. Raises ``InputError`` when ``pos`` is not of that shape.
+    """
+    if pos.dim() != 3 or pos.shape[0] != 1 or pos.shape[1] < 2:
+        raise InputError(f"{POS_EMBED_KEY}: shape {tuple(pos.shape)}, expected (1, 1 + g*g, D)")
+    g_src = square_grid(pos.shape[1] - 1)
+    if g_src is None:
+        raise InputError(f"{POS_EMBED_KEY}: {pos.shape[1]} tokens is not 1 class token + a square patch grid")
+    if grid_dst < 1:
+        raise InputError(f"{POS_EMBED_KEY}: target grid {grid_dst} must be >= 1")
+    d = pos.shape[2]
+    patches = pos[:, 1:].reshape(1, g_src, g_src, d).permute(0, 3, 1, 2).float()  # (1, D, g, g)
+    patches = F.interpolate(patches, size=(grid_dst, grid_dst), mode="bicubic", align_corners=False,
+                            antialias=antialias)
+    patches = patches.permute(0, 2, 3, 1).reshape(1, grid_dst * grid_dst, d).to(pos.dtype)
+    return torch.cat([pos[:, :1], patches], dim=1)
+
+
+def _fit_position_embeddings(encoder: ViTEncoder, sd: dict[str, torch.Tensor], expected: Mapping[str, torch.Tensor],
+                             what: str) -> None:
+    """Resize ``sd``'s position embeddings in place to the model's grid when both are 1 + a square
+    grid of the same width D (saying so on stderr); anything else is left for the strict key check
+    to report."""
+    src, dst = sd.get(POS_EMBED_KEY), expected.get(POS_EMBED_KEY)
+    if src is None or dst is None or tuple(src.shape) == tuple(dst.shape):
+        return
+    if src.dim() != 3 or dst.dim() != 3 or src.shape[0] != 1 or dst.shape[0] != 1 or src.shape[2] != dst.shape[2]:
+        return
+    g_src, g_dst = square_grid(src.shape[1] - 1), square_grid(dst.shape[1] - 1)
+    if g_src is None or g_dst is None:
+        return
+    # the interpolation transformers applies at run time for this model class (DINOv2 with registers
+    # anti-aliases, plain DINOv2 does not), so the result equals running the checkpoint as it is
+    antialias = encoder.spec.kind == "dinov2_reg"
+    sd[POS_EMBED_KEY] = resize_position_embeddings(src, g_dst, antialias=antialias)
+    print(f"sufleca: {what}: position embeddings interpolated from {g_src}x{g_src} to {g_dst}x{g_dst} patches "
+          f"(bicubic{', antialiased' if antialias else ''})", file=sys.stderr)
+
+
 def load_vit_weights(encoder: ViTEncoder, source: str | Path | Mapping[str, torch.Tensor]) -> None:
     """Load pretrained weights into ``encoder.vit`` from a file or a state dict (strict).
 
-    Accepts transformers keys or the original DINOv2/DUNE keys (converted). Raises ``InputError``
-    listing every missing, unexpected or mis-shaped key.
+    Accepts transformers keys or the original DINOv2/DUNE keys (converted). Position embeddings for
+    another square patch grid (e.g. 37 x 37 of a 518 px DINOv2 checkpoint into a 448 px model's
+    32 x 32) are resized with ``resize_position_embeddings``, reported in one line on stderr.
+    Raises ``InputError`` listing every missing, unexpected or mis-shaped key.
     """
     sd = read_weights_file(source) if isinstance(source, (str, Path)) else dict(source)
-    sd = convert_dinov2_state_dict(sd, encoder.vit.state_dict())
+    expected = encoder.vit.state_dict()
+    sd = convert_dinov2_state_dict(sd, expected)
     sd = {k: v for k, v in sd.items() if not k.startswith("pooler.")}
     what = str(source) if isinstance(source, (str, Path)) else "encoder weights"
-    check_state_dict_keys(encoder.vit.state_dict(), sd, what)
+    _fit_position_embeddings(encoder, sd, expected, what)
+    check_state_dict_keys(expected, sd, what)
     encoder.vit.load_state_dict(sd, strict=True)
 
 

@@ -115,6 +115,12 @@ class Mesh:
     def largest_extent(self) -> float:
         return float(self.extents.max())
 
+    def scaled(self, factor: float) -> Mesh:
+        """This mesh with its vertices multiplied by ``factor`` (e.g. 0.001 for a CAD in mm)."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise InputError(f"mesh {self.name!r}: scale factor must be a positive number, got {factor}")
+        return dataclasses.replace(self, vertices=self.vertices * float(factor))
+
     @property
     def up(self) -> np.ndarray:
         """(3,) unit up direction in the CAD frame."""
@@ -128,6 +134,30 @@ class Mesh:
 # --------------------------------------------------------------------------------------------
 # Hashing
 # --------------------------------------------------------------------------------------------
+# Plausible largest extent of a CAD in its own units, taken as metres (or a unit-size normalised
+# CAD): a chair in millimetres (500-1000) or a building-sized extent means the units are wrong.
+PLAUSIBLE_CAD_EXTENT = (0.01, 20.0)
+
+
+def check_cad_units(mesh: Mesh, source: str) -> float:
+    """Refuse a mesh whose largest extent is outside ``PLAUSIBLE_CAD_EXTENT``; return the extent.
+
+    The ``InputError`` names ``source`` (the file), the extent and the ``--cad-scale`` that
+    converts the likely unit (millimetres, centimetres) to metres.
+    """
+    ext = mesh.largest_extent
+    lo, hi = PLAUSIBLE_CAD_EXTENT
+    if lo <= ext <= hi:
+        return ext
+    hint = "check its units"
+    for factor, unit in ((0.01, "centimetres"), (0.001, "millimetres")):
+        if lo <= ext * factor <= 5.0:
+            hint = f"if it is in {unit}, pass --cad-scale {factor:g}"
+            break
+    raise InputError(f"CAD {source}: largest extent {ext:.4g} units, outside the plausible {lo:g}-{hi:g} "
+                     f"for metres; {hint} (--no-unit-check to accept it)")
+
+
 def mesh_hash(mesh: Mesh) -> str:
     """16 hex digits of the sha256 of the mesh's geometry, colour data and up axis.
 

@@ -203,23 +203,58 @@ def load_head(path: str | Path, base: DenseFeaturizer, quiet: bool = False,
     return feat
 
 
+def _auto_featurizer(base: DenseFeaturizer) -> tuple[DenseFeaturizer, str | None]:
+    """``--head auto`` for ``base``: the shipped head when it was trained on ``base``, else ``base``
+    itself with a one-line note saying why (None when the head is used)."""
+    p = default_head_path()
+    if not p.is_file():
+        return base, f"no shipped retrieval head at {p}: retrieval uses the feature model's own descriptors"
+    blob = read_head_file(p)
+    if blob["base_weights_hash"] != base.weights_hash:  # another model: its own descriptors
+        return base, (f"the shipped retrieval head is for feature model {blob['base_weights_hash']}, not "
+                      f"{base.weights_hash}: retrieval uses this model's own descriptors (--head none to say so, "
+                      "or train a head: sufleca index train-head)")
+    return load_head(p, base, blob=blob), None
+
+
+def _note(note: str | None) -> None:
+    if note:
+        print(f"sufleca: note: {note}", file=sys.stderr)
+
+
 def retrieval_featurizer(base: DenseFeaturizer, head: str | Path | None = "auto") -> DenseFeaturizer:
     """The featuriser retrieval uses on top of ``base``.
 
     head: ``"none"`` -> ``base`` itself; a path -> that head (must match ``base``); ``"auto"`` (or
-    None) -> the shipped head when it was trained on ``base`` (the default model), else ``base``.
+    None) -> the shipped head when it was trained on ``base`` (the default model), else ``base``
+    with a one-line note on stderr saying so.
     """
+    feat, note = _featurizer_and_note(base, head)
+    _note(note)
+    return feat
+
+
+def _featurizer_and_note(base: DenseFeaturizer, head: str | Path | None) -> tuple[DenseFeaturizer, str | None]:
     if head in (None, "auto"):
-        p = default_head_path()
-        if not p.is_file():
-            return base
-        blob = read_head_file(p)
-        if blob["base_weights_hash"] != base.weights_hash:  # another model: its own descriptors
-            return base
-        return load_head(p, base, blob=blob)
+        return _auto_featurizer(base)
     if head == "none":
-        return base
-    return load_head(head, base)
+        return base, None
+    return load_head(head, base), None
+
+
+SHIPPED_HEAD = "<shipped>"  # what an index records as head_path for the packaged head file
+
+
+def head_reference(head_path: str | Path) -> str:
+    """What an index manifest records for the head file it was built with: ``SHIPPED_HEAD`` for the
+    packaged head (so that no machine's install path is written), else the path as resolved."""
+    p = Path(head_path).resolve()
+    return SHIPPED_HEAD if p == default_head_path().resolve() else str(p)
+
+
+def resolve_head_reference(ref: str) -> Path:
+    """The head file of a manifest's ``head_path`` (``head_reference``'s inverse)."""
+    return default_head_path() if ref == SHIPPED_HEAD else Path(ref)
 
 
 def featurizer_for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], head: str | Path | None = "auto"
@@ -230,13 +265,20 @@ def featurizer_for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], h
     index records (``meta["head_path"]``) when it still exists, else ``retrieval_featurizer(base)``
     (the index's own check then refuses a mismatch); any other ``head`` as ``retrieval_featurizer``.
     """
+    feat, note = _for_index(base, index_meta, head)
+    _note(note)
+    return feat
+
+
+def _for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], head: str | Path | None
+               ) -> tuple[DenseFeaturizer, str | None]:
     if head in (None, "auto"):
         if base.weights_hash == index_meta.get("weights_hash"):
-            return base
+            return base, None
         recorded = index_meta.get("head_path")
-        if recorded and Path(recorded).is_file():
-            return load_head(recorded, base)
-    return retrieval_featurizer(base, head)
+        if recorded and resolve_head_reference(recorded).is_file():
+            return load_head(resolve_head_reference(recorded), base), None
+    return _featurizer_and_note(base, head)
 
 
 def open_index(path: str | Path, base: DenseFeaturizer, head: str | Path | None = "auto"):
@@ -245,6 +287,7 @@ def open_index(path: str | Path, base: DenseFeaturizer, head: str | Path | None 
     from .index import load_index
 
     index = load_index(path)
-    feat = featurizer_for_index(base, index.meta, head)
-    index.check_featurizer(feat)
+    feat, note = _for_index(base, index.meta, head)
+    index.check_featurizer(feat)  # a stale index is one line, with no note before it
+    _note(note)
     return index, feat

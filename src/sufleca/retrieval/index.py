@@ -600,7 +600,9 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
                 "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(),
                 "build_seconds": round(time.perf_counter() - t0, 3)}
         if getattr(featurizer, "head_path", None):  # a retrieval head loaded from a file (retrieval.head)
-            meta["head_path"] = str(featurizer.head_path)
+            from .head import head_reference
+
+            meta["head_path"] = head_reference(featurizer.head_path)
         if patches is None:  # streamed to tmp/patches.f16
             patches = np.memmap(tmp / "patches.f16", dtype=np.float16, mode="r", shape=(sink.n, dim)) \
                 if sink.n else np.zeros((0, dim), np.float16)
