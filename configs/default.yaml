@@ -3,9 +3,9 @@
 #   sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
 #   OMP_WAIT_POLICY=PASSIVE sufleca train configs/default.yaml
 # Paths are relative to the working directory (the repository root). The small CNN trains from
-# scratch, end to end; the learning rate is higher than METHOD §2's 1.1e-4 (which is for a frozen
+# scratch, end to end; the learning rate is higher than the paper's 1.1e-4 (which is for a frozen
 # pretrained encoder with only the DPT head trained): a from-scratch CNN needs ~1e-3 with AdamW.
-# Curriculum (see notes/README): the room crops are mixed with 16,000 object-centric renders
+# Curriculum (README, "The default model"): the room crops are mixed with 16,000 object-centric renders
 # (data.objects, generated and cached by the train command), and the loss first treats every
 # object as 4-fold, then 2-fold symmetric about up (NOCs up to a quarter / half turn, learnt in a
 # few hundred steps) before the labelled symmetries. BatchNorm and a NOC head on the raw DPT

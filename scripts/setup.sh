@@ -25,7 +25,7 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "im
 fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-# The CPU build of torch first, so that nothing later pulls a CUDA build (DESIGN.md §4).
+# The CPU build of torch first, so that nothing later pulls a CUDA build (a plain `torch` pulls a several-GB CUDA build).
 .venv/bin/python -c "import torch" 2>/dev/null || .venv/bin/python -m pip install -q torch==2.13.0
 if [ "$extra" = "dev" ]; then
   .venv/bin/python -m pip install -q -e ".[dev]"

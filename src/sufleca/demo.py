@@ -46,11 +46,11 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
 
     Returns the JSON payload (also written to ``out_dir/result.json``).
     """
-    from .cli.outputs import write_alignment_outputs
+    from .cli.outputs import prepare_out_dir, write_alignment_outputs
     from .models.registry import load_featurizer
     from .pipeline import Aligner
 
-    out = Path(out_dir)
+    out = prepare_out_dir(out_dir)
     t0 = time.perf_counter()
     frame, meshes = make_demo_frame(seed, degrade)
     t_scene = time.perf_counter() - t0

@@ -27,12 +27,23 @@ PALETTE = np.array([
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0])
 
 
+def label_anchor(silhouette: np.ndarray) -> tuple[int, int] | None:
+    """The pixel ``(u, v)`` of a (H,W) bool silhouette farthest from its border (the centre of its
+    widest part), where a label sits on the object whatever its shape; None when it is empty.
+    Ties go to the first pixel in row-major order."""
+    if not silhouette.any():
+        return None
+    dist = ndimage.distance_transform_edt(np.pad(silhouette, 1))[1:-1, 1:-1]
+    v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    return int(u), int(v)
+
+
 def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]],
             labels: Sequence[str] | None = None, alpha: float = 0.45, renderer=None) -> np.ndarray:
     """The photo (H,W,3) uint8 with each (mesh, T_cam_from_cad) drawn as a translucent fill and outline.
 
-    Objects occlude each other by depth. ``labels`` (one per object) are written at each
-    silhouette's top-left corner. Returns a new (H,W,3) uint8 image.
+    Objects occlude each other by depth. ``labels`` (one per object) are written on each visible
+    silhouette, centred at ``label_anchor``. Returns a new (H,W,3) uint8 image.
     """
     out = np.asarray(image, dtype=np.uint8).copy()
     if not objects:
@@ -56,13 +67,17 @@ def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Tra
     if labels:
         pil = Image.fromarray(out)
         draw = ImageDraw.Draw(pil)
+        H, W = inst.shape
         for i, text in enumerate(labels[: len(objects)]):
-            v, u = np.nonzero(inst == i + 1)
-            if u.size:
-                xy = (int(u.min()), max(int(v.min()) - 12, 0))
-                draw.rectangle([xy[0], xy[1], xy[0] + 7 * len(text) + 4, xy[1] + 12],
-                               fill=tuple(int(c) for c in PALETTE[i % len(PALETTE)]))
-                draw.text((xy[0] + 2, xy[1]), text, fill=(255, 255, 255))
+            anchor = label_anchor(inst == i + 1)
+            if anchor is None:
+                continue
+            w, h = 7 * len(text) + 4, 12
+            # the label box centred on the anchor, kept inside the image
+            x0 = int(np.clip(anchor[0] - w // 2, 0, max(W - w, 0)))
+            y0 = int(np.clip(anchor[1] - h // 2, 0, max(H - h, 0)))
+            draw.rectangle([x0, y0, x0 + w, y0 + h], fill=tuple(int(c) for c in PALETTE[i % len(PALETTE)]))
+            draw.text((x0 + 2, y0), text, fill=(255, 255, 255))
         out = np.asarray(pil)
     return out
 

@@ -85,5 +85,7 @@ def test_registry_defers_other_names_to_feature_model(monkeypatch):
 
     monkeypatch.setattr(fm, "load_model", fake_load_model)
     assert load_featurizer("some/model.pt", device="cpu").seed == 9
-    assert seen["args"] == ("some/model.pt", "cpu")
+    assert seen["args"] == ("some/model.pt", torch.device("cpu"))  # the device checked first
+    with pytest.raises(InputError, match="'banana' is not a torch device"):
+        load_featurizer("some/model.pt", device="banana")
 

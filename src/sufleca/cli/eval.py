@@ -34,9 +34,12 @@ def _common(p: argparse.ArgumentParser, predictions_help: str, default_ranking: 
                         "ranks of detector confidence and fit score")
     p.add_argument("--scale-error", choices=SCALE_ERRORS, default="scan2cad",
                    help="scale error: scan2cad = |mean(s/s_gt) - 1| (default), release = mean |s/s_gt - 1|")
-    p.add_argument("--max-translation-cm", type=float, default=20.0)
-    p.add_argument("--max-rotation-deg", type=float, default=20.0)
-    p.add_argument("--max-scale-pct", type=float, default=20.0)
+    p.add_argument("--max-translation-cm", type=float, default=20.0,
+                   help="an alignment is correct only within this translation error (default 20 cm)")
+    p.add_argument("--max-rotation-deg", type=float, default=20.0,
+                   help="... and this rotation error, minimised over the CAD's symmetry (default 20 degrees)")
+    p.add_argument("--max-scale-pct", type=float, default=20.0,
+                   help="... and this scale error (--scale-error, default 20 %%)")
     p.add_argument("--exclude-scenes-without-predictions", action="store_true",
                    help="leave GT of scenes without any prediction out of the denominators (as the SUFLECA "
                         "release does; by default every GT instance counts)")
@@ -45,7 +48,7 @@ def _common(p: argparse.ArgumentParser, predictions_help: str, default_ranking: 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("eval", help="score predictions against Scan2CAD annotations",
-                              description="Score alignments against Scan2CAD annotations (METHOD §6).")
+                              description="Score alignments against Scan2CAD annotations (docs/conventions.md, section Error metrics and accuracy).")
     sub = p.add_subparsers(dest="eval_mode", metavar="MODE", required=True)
     s = sub.add_parser("scan2cad", help="scan-level: a benchmark CSV of alignments in scan coordinates",
                        description="Scan-level matching of a Scan2CAD benchmark CSV.")

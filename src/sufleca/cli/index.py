@@ -12,7 +12,7 @@ from ..errors import InputError
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("index", help="build or inspect a CAD retrieval index",
                        description="Zero-shot CAD retrieval index: 48 grey template views per CAD, featurised "
-                                   "and pooled (METHOD §7).")
+                                   "and pooled (docs/method.md, section Zero-shot retrieval).")
     isub = p.add_subparsers(dest="index_command", metavar="ACTION")
     b = isub.add_parser("build", help="render, featurise and index every mesh under MESH_DIR...",
                         description="Index every mesh file (.obj .ply .off .stl .glb .gltf) found recursively under "

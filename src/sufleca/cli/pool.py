@@ -1,4 +1,4 @@
-"""``sufleca pool build MESH... --out DIR``: precompute render pools (METHOD §4) for CAD files.
+"""``sufleca pool build MESH... --out DIR``: precompute render pools (docs/method.md, section 0) for CAD files.
 
 Writes one pool per CAD into DIR, named as ``PoolCache`` names them (``<mesh_hash>-<key>.npz``, so
 DIR can serve directly as an ``Aligner``'s pool cache), and ``index.json``: mesh path -> pool

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 from ..errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("retrieve", help="retrieve CADs for a masked object from an index",
-                       description="Zero-shot CAD retrieval (METHOD §7): coarse pooled search over the index's "
+                       description="Zero-shot CAD retrieval (docs/method.md, section Zero-shot retrieval): coarse pooled search over the index's "
                                    "template views, patch-level rerank, best view per CAD. Prints a table and "
                                    "writes retrieval.json into --out.")
     p.add_argument("--image", required=True, help="RGB image (PNG/JPEG)")
@@ -36,9 +34,11 @@ def run(args: argparse.Namespace) -> int:
     from ..models.registry import load_featurizer
     from ..retrieval import SearchConfig, describe_query, search
     from ..retrieval.head import open_index
+    from .outputs import prepare_out_dir, write_json
 
     if args.top < 1:
         raise InputError(f"--top: must be >= 1, got {args.top}")
+    out = prepare_out_dir(args.out)
     image = read_image(args.image)
     mask = read_mask(args.mask, args.instance)
     if mask.shape != image.shape[:2]:
@@ -66,12 +66,10 @@ def run(args: argparse.Namespace) -> int:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
     if not hits:
         print("(no CAD)")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     payload = {"image": str(args.image), "mask": str(args.mask), "instance": args.instance,
                "index": str(args.index), "index_key": index.key, "category": args.category, "top": args.top,
                "search_config": cfg.to_dict(), "hits": [h.to_dict() for h in hits],
                "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
-    (out / "retrieval.json").write_text(json.dumps(payload, indent=2))
+    write_json(out / "retrieval.json", payload)
     print(f"{len(hits)} CADs in {timings['total_ms']:.0f} ms; wrote {out / 'retrieval.json'}")
     return 0

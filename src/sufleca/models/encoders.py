@@ -22,10 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import pickle
-import struct
 import sys
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -35,10 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
-
-# what torch.load raises on a corrupt, truncated or refused (non-weights-only) file
-TORCH_LOAD_ERRORS = (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, struct.error,
-                     zipfile.BadZipFile)
+from ..io import load_torch_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -275,10 +269,7 @@ def read_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
         return dict(load_file(str(path)))
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except TORCH_LOAD_ERRORS as exc:  # unpickling refused or a corrupt file: one line naming it
-        raise InputError(f"weights file {path}: cannot read ({type(exc).__name__}: {exc})") from None
+    obj = load_torch_file(path, "weights file")
     for key in ("model", "state_dict"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
