@@ -6,6 +6,8 @@ stage (lift, FPS, pool, render selection, matching, filter, RANSAC, fit score) w
 independently of the trained model.
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -105,7 +107,7 @@ def test_align_many_image_mode(scene, aligner_factory):
 
 def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_factory):
     mesh, _, T, _ = scene
-    res = aligner_factory(verify={"n_views": 3, "turns": 1, "free_space_weight": 0.0, "refine_iters": 0}).align(
+    res = aligner_factory(verify={"mode": "points", "n_views": 3, "turns": 1, "free_space_weight": 0.0, "refine_iters": 0}).align(
         _obs(scene), mesh)
     assert res.status == "ok", res.message
     tried = res.diagnostics["verify"]
@@ -122,8 +124,9 @@ def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
     # verification off is the paper's path: no verification diagnostics
-    assert "verify" not in aligner_factory(verify={"enabled": False}).align(_obs(scene), mesh).diagnostics
-    assert "verify" in aligner_factory().align(_obs(scene), mesh).diagnostics
+    plain = aligner_factory(verify={"enabled": False}).align(_obs(scene), mesh).diagnostics
+    assert "verify" not in plain and "verification" not in plain
+    assert "verification" in aligner_factory().align(_obs(scene), mesh).diagnostics
 
 
 def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_factory, monkeypatch):
@@ -133,18 +136,24 @@ def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_fact
     real = pl.Aligner._fit_view
     state = {"first": None}
 
-    def failing_first(self, view, *args, **kw):
+    def failing_first(self, inst, view, diag):
         if state["first"] is None:
             state["first"] = view
-            return self._fail("too_few_matches", "forced", args[4], args[5], view=view)
-        return real(self, view, *args, **kw)
+            return self._fail("too_few_matches", "forced", inst.timer, diag, view=view)
+        return real(self, inst, view, diag)
 
     monkeypatch.setattr(pl.Aligner, "_fit_view", failing_first)
-    res = aligner_factory(verify={"n_views": 3, "margin": 1.0}).align(_obs(scene), mesh)
+    res = aligner_factory(verify={"mode": "points", "n_views": 3, "margin": 1.0}).align(_obs(scene), mesh)
     assert res.status == "ok" and res.view != state["first"]
     assert res.diagnostics["verify"][0] == {"view": state["first"], "status": "too_few_matches", "agreement": None}
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 10
+    # render-and-compare chooses among the fits that succeeded
+    state["first"] = None
+    res = aligner_factory().align(_obs(scene), mesh)
+    assert res.status == "ok" and res.view != state["first"]
+    assert res.diagnostics["verified_views"][0] == {"view": state["first"], "status": "too_few_matches"}
+    assert all(h["view"] != state["first"] for h in res.diagnostics["verification"]["hypotheses"])
 
 
 def test_matches_with_negative_similarity_still_align(scene, aligner_factory, monkeypatch):
@@ -181,8 +190,8 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     obs = Observation(out.rgb, out.depth, out.instance == 1, cam)
     real = pl.Aligner._fit_view
 
-    def turned_fit(self, view, views, *args, **kw):
-        res = real(self, view, views, *args, **kw)
+    def turned_fit(self, inst, view, diag):
+        res = real(self, inst, view, diag)
         if res.status == "ok":
             surface = self.pool_for(mesh).surface_cad
             res.T_cam_from_cad = turned_pose(res.T_cam_from_cad, 2, surface.min(axis=0), surface.max(axis=0))
@@ -191,7 +200,7 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     monkeypatch.setattr(pl.Aligner, "_fit_view", turned_fit)
     plain = aligner_factory(verify={"enabled": False}).align(obs, mesh)
     assert plain.status == "ok" and pose_errors(plain.T_cam_from_cad, T, "__SYM_NONE").rotation_deg[0] > 150
-    res = aligner_factory(verify={"n_views": 1, "turns": 2, "free_space_weight": 1.0, "refine_iters": 5}).align(
+    res = aligner_factory(verify={"mode": "points", "n_views": 1, "turns": 2, "free_space_weight": 1.0, "refine_iters": 5}).align(
         obs, mesh)
     assert res.status == "ok" and res.diagnostics["turn_deg"] == 180
     tried = res.diagnostics["verify"]
@@ -199,3 +208,12 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     assert tried[1]["free_space"] < tried[0]["free_space"]
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 10 and err.translation_m[0] < 0.05
+    # render-and-compare (the default) turns it back too, refines it, and says it is confident
+    res = aligner_factory().align(obs, mesh)
+    ver = res.diagnostics["verification"]
+    assert res.status == "ok" and ver["turn_deg"] == 180 and ver["confident"] is True
+    assert ver["score"] >= ver["before_refinement"]["score"] and ver["n_renders"] >= len(ver["hypotheses"])
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.rotation_deg[0] < 3 and err.translation_m[0] < 0.02
+    data = json.loads(res.to_json())
+    assert data["verification"]["mode"] == "render" and data["confident"] is True and "verification" not in data["diagnostics"]

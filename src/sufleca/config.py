@@ -258,32 +258,97 @@ class PoolConfig(ConfigBase):
 
 
 @dataclasses.dataclass(frozen=True)
+class RenderCompareConfig(ConfigBase):
+    """Render-and-compare verification (``verification``), used when ``verify.mode == "render"``.
+
+    Hypotheses: the correspondence fits of the ``verify.n_views`` best views, each turned about the
+    CAD's own up axis by multiples of ``360 / turns`` degrees (the posed box keeps its place and
+    size). Each is rendered (z-buffered) in the observation's camera over the instance's square crop
+    grown by ``crop_margin`` per side, at ``size`` x ``size`` pixels, and scored
+    ``depth_weight * A + silhouette_weight * S - free_space_weight * V - anisotropy_weight * log(max s / min s)``
+    (``verification.scoring``: depth agreement within ``tau = max(tau_min, tau_rel * spread)`` of the
+    observed points, silhouette agreement where only free-space pixels outside the mask count
+    against the pose, free-space share). The ``refine_top`` best are refined
+    (``verification.refine``: up to ``refine_rounds`` renders, ``icp_steps`` ICP steps each, over at
+    most ``max_observed_points`` lifted points), and the best-scoring pose is kept. It is
+    ``confident`` when its depth agreement reaches ``confident_depth`` and its free-space share stays
+    at or below ``confident_free_space``.
+
+    Upright prior: with ``upright`` (or whenever the observation gives ``up_cam``), each hypothesis
+    also comes tilted upright, its CAD up axis along the scene's up direction (``Observation.up_cam``,
+    else estimated from the depth map's dominant horizontal plane, ``geometry.gravity``), and every
+    hypothesis's total loses ``tilt_weight * tilt / 90 degrees``. Off for objects that may lie on
+    their side."""
+
+    size: int = 96
+    crop_margin: float = 0.25
+    turns: int = 4
+    tau_rel: float = 0.1
+    tau_min: float = 0.02
+    depth_weight: float = 1.0
+    silhouette_weight: float = 1.0
+    free_space_weight: float = 1.0
+    anisotropy_weight: float = 0.0
+    refine_top: int = 2
+    refine_rounds: int = 6
+    icp_steps: int = 2
+    max_observed_points: int = 1500
+    confident_depth: float = 0.5
+    confident_free_space: float = 0.2
+    upright: bool = False
+    tilt_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(16 <= self.size <= 512, n, "size", self.size, "must be in [16, 512]")
+        _check(0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin, "must be in [0, 2]")
+        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
+        _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
+        _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
+        for f in ("depth_weight", "silhouette_weight", "free_space_weight", "anisotropy_weight"):
+            _check(getattr(self, f) >= 0, n, f, getattr(self, f), "must be >= 0")
+        _check(self.refine_top >= 0, n, "refine_top", self.refine_top, "must be >= 0")
+        _check(self.refine_rounds >= 0, n, "refine_rounds", self.refine_rounds, "must be >= 0")
+        _check(self.icp_steps >= 1, n, "icp_steps", self.icp_steps, "must be >= 1")
+        _check(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
+        _check(0 <= self.confident_depth <= 1, n, "confident_depth", self.confident_depth, "must be in [0, 1]")
+        _check(0 <= self.confident_free_space <= 1, n, "confident_free_space", self.confident_free_space,
+               "must be in [0, 1]")
+        _check(self.tilt_weight >= 0, n, "tilt_weight", self.tilt_weight, "must be >= 0")
+
+
+VERIFY_MODES = ("render", "points")
+
+
+@dataclasses.dataclass(frozen=True)
 class VerifyConfig(ConfigBase):
-    """Geometric verification of the pose, our addition to METHOD §5.4 (``geometry.verify``);
+    """Verification of the pose over several hypotheses, our addition to the paper's method;
     ``enabled = False`` is the paper's single render selection and fit, as written.
 
-    Hypotheses: the fits (steps 5-11) of the ``n_views`` best-scoring views, each also turned about
-    the CAD's up axis by multiples of ``360 / turns`` degrees (1: none, 2: a half turn, 4: quarter
-    turns; the posed box keeps its place and size, ``turned_pose``): descriptors that confuse an
-    object's front with its back give a consistent but turned pose. ``refine_iters`` > 0 moves each
-    hypothesis by translation-only ICP onto the observed points (``refine_translation``). Each
-    scores ``agreement - free_space_weight * violation``: the share of observed points within
-    ``tau = max(tau_min, tau_rel * spread)`` of the posed CAD surface (``surface_agreement``) less the
-    share of the posed surface that lies where the depth map sees through it
-    (``free_space_violation``). The best view's own pose stands unless another hypothesis scores
-    higher by more than ``margin`` (near-symmetric shapes score alike either way); ``margin = 1``
-    only falls back to the next views when a fit fails. The scores and the refinement use even
-    subsamples of at most ``max_surface_points`` CAD surface samples (the pool's point maps) and
-    ``max_observed_points`` lifted points. A turned pose keeps the ``fit_score`` of the
-    correspondence fit it came from (diagnostics ``turn_deg`` says which turn was kept).
+    ``mode = "render"`` (the default): render-and-compare of the ``n_views`` best views' fits and
+    their turns about the CAD's up axis, refinement and a confidence flag, all set in ``render``
+    (``RenderCompareConfig``, ``verification``).
 
-    The defaults (3 views, agreement only) were chosen on the synthetic benchmark (README, "Where
-    this differs from the paper"): with the shipped model the turns, the free-space term and the
-    ICP (the benchmark's ``turns`` variant) cost ~5x the time for no gain there. ``n_views = 1,
-    turns = 1, refine_iters = 0`` verifies nothing, as ``enabled = False``."""
+    ``mode = "points"`` (the previous default): the fits (steps 5-11) of the ``n_views`` best-scoring
+    views, each also turned about the CAD's up axis by multiples of ``360 / turns`` degrees (1: none,
+    2: a half turn, 4: quarter turns; the posed box keeps its place and size, ``turned_pose``).
+    ``refine_iters`` > 0 moves each hypothesis by translation-only ICP onto the observed points
+    (``refine_translation``). Each scores ``agreement - free_space_weight * violation``: the share of
+    observed points within ``tau = max(tau_min, tau_rel * spread)`` of the posed CAD surface
+    (``surface_agreement``) less the share of the posed surface that lies where the depth map sees
+    through it (``free_space_violation``). The best view's own pose stands unless another hypothesis
+    scores higher by more than ``margin``; ``margin = 1`` only falls back to the next views when a
+    fit fails. The scores and the refinement use even subsamples of at most ``max_surface_points``
+    CAD surface samples (the pool's point maps) and ``max_observed_points`` lifted points.
+
+    A turned or refined pose keeps the ``fit_score`` and the ``uncertainty`` of the correspondence
+    fit it came from. ``n_views = 1`` with no turns and no refinement verifies nothing, as
+    ``enabled = False``."""
 
     enabled: bool = True
+    mode: str = "render"
     n_views: int = 3
+    render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
     tau_rel: float = 0.1
     tau_min: float = 0.02
     margin: float = 0.05
@@ -295,6 +360,7 @@ class VerifyConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
+        _check(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
         _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
         _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
         _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
@@ -308,7 +374,12 @@ class VerifyConfig(ConfigBase):
     @property
     def active(self) -> bool:
         """Whether any hypothesis beyond the best view's own pose is considered."""
-        return self.enabled and (self.n_views > 1 or self.turns > 1 or self.refine_iters > 0)
+        if not self.enabled:
+            return False
+        if self.mode == "render":
+            return self.n_views > 1 or self.render.turns > 1 or (self.render.refine_top > 0
+                                                                 and self.render.refine_rounds > 0)
+        return self.n_views > 1 or self.turns > 1 or self.refine_iters > 0
 
 
 @dataclasses.dataclass(frozen=True)

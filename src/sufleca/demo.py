@@ -105,7 +105,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         return "-" if x is None else format(x, fmt)
 
     head = f"{'obj':>3}  {'category':<10} {'status':<24} {'t err cm':>8} {'R err °':>8} {'s err %':>8}  " \
-           f"{'correct':<7} {'ms':>6}"
+           f"{'correct':<7} {'confident':<9} {'ms':>6}"
     lines = [head, "-" * len(head)]
     for r in rows:
         res = r["result"]
@@ -113,5 +113,6 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         lines.append(f"{r['object']:>3}  {r['category']:<10} {res['status']:<24} "
                      f"{num(None if t is None else 100 * t, '8.1f')} {num(r['rotation_deg'], '8.1f')} "
                      f"{num(r['scale_pct'], '8.1f')}  {'yes' if r['correct'] else 'no':<7} "
+                     f"{ {True: 'yes', False: 'no', None: '-'}[res.get('confident')]:<9} "
                      f"{res['timings_ms']['total']:6.0f}")
     return "\n".join(lines)

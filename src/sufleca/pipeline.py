@@ -26,6 +26,7 @@ from .config import AlignerConfig
 from .errors import InputError
 from .geometry.cleaning import lift_and_clean
 from .geometry.fit_score import fit_score, pose_covariance
+from .geometry.gravity import estimate_up
 from .geometry.sampling import fps
 from .geometry.verify import (
     agreement_threshold,
@@ -42,6 +43,7 @@ from .pool import PoolCache, RenderPool, default_cache_dir
 from .render.mesh import Mesh, load_mesh
 from .robust.ransac import ransac_9d
 from .types import AlignmentResult, Camera, Observation
+from .verification import crop_view, verify_render
 
 CadLike = Mesh | str | Path
 MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
@@ -92,6 +94,23 @@ class _Timer:
         return out
 
 
+@dataclasses.dataclass
+class _Instance:
+    """What the stages after render selection share about one instance: the observation and its CAD
+    (mesh, render pool and the pool's views as (select descriptors, match points, match descriptors)),
+    the descriptors (N,D) at the FPS-ordered target points q_all (N,3, camera frame), every lifted
+    point X_cam (M,3) and the stage timer."""
+
+    obs: Observation
+    mesh: Mesh
+    pool: RenderPool
+    views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    desc: np.ndarray
+    q_all: np.ndarray
+    X_cam: np.ndarray
+    timer: _Timer
+
+
 class Aligner:
     """Align CAD models to instances in RGB-D images.
 
@@ -131,20 +150,27 @@ class Aligner:
     def align(self, observation: Observation, cad: CadLike) -> AlignmentResult:
         """Align ``cad`` to the instance ``observation.mask`` of ``observation.image``."""
         return self.align_many(observation.image, observation.depth, observation.camera,
-                               [observation.mask], [cad], [observation.detection_score])[0]
+                               [observation.mask], [cad], [observation.detection_score],
+                               up_cam=observation.up_cam)[0]
 
     def align_many(self, image: np.ndarray, depth: np.ndarray, camera: Camera,
                    masks: Sequence[np.ndarray], cads: Sequence[CadLike],
-                   detection_scores: Sequence[float] | None = None) -> list[AlignmentResult]:
+                   detection_scores: Sequence[float] | None = None,
+                   up_cam: np.ndarray | None = None) -> list[AlignmentResult]:
         """Align one CAD per instance mask of one image (H,W,3) uint8 with depth (H,W) metres.
 
         With ``config.pool.crop_margin`` None the whole image is featurised once for all
-        instances; otherwise each instance's square crop is featurised.
+        instances; otherwise each instance's square crop is featurised. ``up_cam`` (3,): the scene's
+        up direction in the camera frame when known (else, with ``verify.render.upright``, it is
+        estimated once from the depth map).
         """
         if len(masks) != len(cads):
             raise InputError(f"align_many: {len(masks)} masks but {len(cads)} CADs")
         scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
-        observations = [Observation(image, depth, m, camera, s) for m, s in zip(masks, scores)]
+        vcfg = self.config.verify
+        if up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright and masks:
+            up_cam = estimate_up(depth, camera)  # once per image: the scene's up, for the upright prior
+        observations = [Observation(image, depth, m, camera, s, up_cam) for m, s in zip(masks, scores)]
         fmap = None
         fmap_ms = 0.0
         if self.config.pool.crop_margin is None and observations:
@@ -228,21 +254,50 @@ class Aligner:
         best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
         diag["view_scores"] = [float(x) for x in view_scores]
         timer.lap("render_select")
+        inst = _Instance(obs, mesh, pool, views, desc, q_all, lifted.X_cam, timer)
         if not cfg.verify.active:
-            return self._fit_view(best, views, desc, q_all, lifted.X_cam, timer, diag)
-        return self._verify(obs, pool, best, view_scores, views, desc, q_all, lifted.X_cam, timer, diag)
-
-    def _verify(self, obs: Observation, pool: RenderPool, best: int, view_scores: Sequence[float],
-                views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], desc: np.ndarray, q_all: np.ndarray,
-                X_cam: np.ndarray, timer: _Timer, diag: dict[str, Any]) -> AlignmentResult:
-        """Fit the ``verify.n_views`` best views, try each pose's ``verify.turns`` turns about up, and
-        keep the hypothesis with the best geometric score (``VerifyConfig``); the best view's own pose
-        stands unless another scores higher by more than ``verify.margin``."""
-        vcfg = self.config.verify
-        n_try = min(vcfg.n_views, len(views))
+            return self._fit_view(inst, best, diag)
         # stable order: higher score first, ties by the lower index (the same V* as select_view)
         ranked = [best] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
-        surface = pool.surface_cad
+        ranked = ranked[: min(cfg.verify.n_views, len(views))]
+        if cfg.verify.mode == "render":
+            return self._verify_render(inst, ranked, diag)
+        return self._verify_points(inst, ranked, diag)
+
+    def _verify_render(self, inst: _Instance, ranked: Sequence[int], diag: dict[str, Any]) -> AlignmentResult:
+        """Fit the ranked views, then keep the render-and-compare choice among their turned and refined
+        poses (``verification.verify_render``); ``result.diagnostics["verification"]`` says what won."""
+        rcfg = self.config.verify.render
+        fits = [self._fit_view(inst, v, dict(diag)) for v in ranked]
+        ok = [(v, r) for v, r in zip(ranked, fits) if r.status == "ok" and r.T_cam_from_cad is not None]
+        if not ok:
+            inst.timer.lap("verify")
+            out = fits[0]
+            out.timings_ms = inst.timer.total()
+            return out
+        view = crop_view(inst.obs.mask, inst.obs.depth, inst.obs.camera, rcfg.size, rcfg.crop_margin)
+        r = self.config.ransac
+        up = inst.obs.up_cam  # given, or estimated per image by align_many when rcfg.upright
+        outcome = verify_render(inst.mesh, [(v, res.T_cam_from_cad) for v, res in ok], view, inst.X_cam, rcfg,
+                                (r.min_scale, r.max_scale, r.max_aspect), up_cam=up)
+        assert outcome is not None
+        source = dict(ok)[outcome.chosen.view]  # the correspondence fit the chosen pose came from
+        out = dataclasses.replace(source, T_cam_from_cad=outcome.T_cam_from_cad, diagnostics=dict(source.diagnostics))
+        out.diagnostics["verification"] = outcome.to_dict()
+        out.diagnostics["confident"] = outcome.confident
+        out.diagnostics["turn_deg"] = outcome.chosen.turn_deg
+        out.diagnostics["verified_views"] = [{"view": int(v), "status": res.status} for v, res in zip(ranked, fits)]
+        inst.timer.lap("verify")
+        out.timings_ms = inst.timer.total()
+        return out
+
+    def _verify_points(self, inst: _Instance, ranked: Sequence[int], diag: dict[str, Any]) -> AlignmentResult:
+        """Fit the ranked views, try each pose's ``verify.turns`` turns about up, and keep the
+        hypothesis with the best point-agreement score (``VerifyConfig``, mode "points"); the best
+        view's own pose stands unless another scores higher by more than ``verify.margin``."""
+        vcfg = self.config.verify
+        timer, X_cam, obs = inst.timer, inst.X_cam, inst.obs
+        surface = inst.pool.surface_cad
         lo, hi = surface.min(axis=0), surface.max(axis=0)
         # even subsamples: the scores are fractions, the refinement a mean offset
         surface = _even_subsample(surface, vcfg.max_surface_points)
@@ -252,15 +307,15 @@ class Aligner:
         first: AlignmentResult | None = None
         chosen: AlignmentResult | None = None
         tried = []
-        for v in ranked[:n_try]:
-            res = self._fit_view(v, views, desc, q_all, X_cam, timer, dict(diag))
+        for v in ranked:
+            res = self._fit_view(inst, v, dict(diag))
             first = first or res
             if res.status != "ok" or res.T_cam_from_cad is None:
                 tried.append({"view": int(v), "status": res.status, "agreement": None})
                 timer.lap("verify")
                 continue
             for k in range(0, 4, step):
-                T = turned_pose(res.T_cam_from_cad, k, lo, hi)
+                T = turned_pose(res.T_cam_from_cad, k, lo, hi, inst.mesh.up)
                 if vcfg.refine_iters > 0:
                     T = refine_translation(X_ver, surface, T, tau, vcfg.refine_iters)
                 agree = surface_agreement(X_ver, surface, T, tau)
@@ -283,13 +338,12 @@ class Aligner:
         out.timings_ms = timer.total()
         return out
 
-    def _fit_view(self, view: int, views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], desc: np.ndarray,
-                  q_all: np.ndarray, X_cam: np.ndarray, timer: _Timer, diag: dict[str, Any]) -> AlignmentResult:
-        """METHOD §5 steps 5-11 against one view of the pool (``views[view]``)."""
+    def _fit_view(self, inst: _Instance, view: int, diag: dict[str, Any]) -> AlignmentResult:
+        """Steps 5-11 (matching, filter, RANSAC, fit score) against one view of the pool."""
         cfg = self.config
-        best = view
+        best, timer, desc, q_all, X_cam = view, inst.timer, inst.desc, inst.q_all, inst.X_cam
         # 5. matching against (at most n_source_points FPS points of) the chosen view
-        _, src_xyz, src_desc = views[best]
+        _, src_xyz, src_desc = inst.views[best]
         if len(src_xyz) > cfg.n_source_points:
             keep = fps(src_xyz, cfg.n_source_points, seed=cfg.sampling.seed)
             src_xyz, src_desc = src_xyz[keep], src_desc[keep]

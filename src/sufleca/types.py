@@ -39,6 +39,8 @@ class Camera:
     cy: float
     width: int
     height: int
+    # a crop's camera (``cropped``) may have its principal point outside its own image
+    principal_point_inside: bool = dataclasses.field(default=True, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy"):
@@ -49,7 +51,7 @@ class Camera:
             raise InputError(f"intrinsics: focal lengths must be > 0, got fx={self.fx}, fy={self.fy}")
         if int(self.width) != self.width or int(self.height) != self.height or self.width < 1 or self.height < 1:
             raise InputError(f"intrinsics: image size must be positive integers, got {self.width}x{self.height}")
-        if not (0 <= self.cx <= self.width - 1 and 0 <= self.cy <= self.height - 1):
+        if self.principal_point_inside and not (0 <= self.cx <= self.width - 1 and 0 <= self.cy <= self.height - 1):
             raise InputError(
                 f"intrinsics: principal point ({self.cx}, {self.cy}) lies outside the "
                 f"{self.width}x{self.height} image"
@@ -83,6 +85,14 @@ class Camera:
         sx, sy = width / self.width, height / self.height
         return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
                       width, height)
+
+    def cropped(self, x0: float, y0: float, side: float, size: int) -> Camera:
+        """The camera of the ``side`` x ``side`` window at (x0, y0) of this image resampled to
+        ``size`` x ``size`` pixels (same rays; pixel centres stay at integer coordinates); its
+        principal point may lie outside the crop."""
+        k = size / side
+        return Camera(self.fx * k, self.fy * k, (self.cx - x0 + 0.5) * k - 0.5, (self.cy - y0 + 0.5) * k - 0.5,
+                      size, size, principal_point_inside=False)
 
     def to_dict(self) -> dict[str, float | int]:
         return dataclasses.asdict(self)
@@ -147,6 +157,8 @@ class Observation:
 
     image: (H,W,3) uint8 RGB; depth: (H,W) float32 metres, 0 = invalid; mask: (H,W) bool;
     camera: intrinsics of this image size. ``detection_score`` is an optional upstream confidence.
+    up_cam: optional (3,) direction against gravity in the camera frame (from a camera pose or an
+    IMU), used by the upright prior of render-and-compare verification; normalised on creation.
     """
 
     image: np.ndarray
@@ -154,6 +166,7 @@ class Observation:
     mask: np.ndarray
     camera: Camera
     detection_score: float = 1.0
+    up_cam: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         img = np.asarray(self.image)
@@ -173,6 +186,11 @@ class Observation:
         object.__setattr__(self, "image", img)
         object.__setattr__(self, "depth", depth)
         object.__setattr__(self, "mask", mask.astype(bool))
+        if self.up_cam is not None:
+            up = np.asarray(self.up_cam, dtype=np.float64)
+            if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+                raise InputError(f"up_cam: expected a finite non-zero (3,) vector, got {self.up_cam!r}")
+            object.__setattr__(self, "up_cam", up / np.linalg.norm(up))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,6 +253,9 @@ class AlignmentResult:
     inliers, lifted points) stay in memory for visualisation. ``uncertainty`` is the
     ``PoseUncertainty`` (9x9 covariance and per-parameter standard deviations) of the
     correspondence fit the pose came from, ``None`` when the fit failed or is degenerate.
+    ``confident`` and the ``verification`` block (render-and-compare: scores of the chosen pose,
+    the chosen view and turn, refinement steps, renders, every hypothesis) come from the
+    diagnostics of the verification stage.
     """
 
     status: str
@@ -257,6 +278,15 @@ class AlignmentResult:
     def ok(self) -> bool:
         return self.status == "ok"
 
+    @property
+    def confident(self) -> bool | None:
+        """Whether render-and-compare found the pose explains the observation (``verification``'s
+        documented thresholds); False for a failed alignment; None when it was not verified that way."""
+        if not self.ok:
+            return False
+        flag = self.diagnostics.get("confident")
+        return None if flag is None else bool(flag)
+
     def to_dict(self) -> dict[str, Any]:
         T = self.T_cam_from_cad
         return {
@@ -274,8 +304,11 @@ class AlignmentResult:
             "config_hash": self.config_hash,
             "message": self.message,
             "uncertainty": None if self.uncertainty is None else json_safe(self.uncertainty.to_dict()),
+            "confident": self.confident,
+            "verification": json_safe(self.diagnostics.get("verification")),
             "diagnostics": {k: json_safe(v) for k, v in self.diagnostics.items()
-                            if v is None or isinstance(v, (bool, int, float, str, list, dict, np.generic))},
+                            if k not in ("verification", "confident")
+                            and (v is None or isinstance(v, (bool, int, float, str, list, dict, np.generic)))},
         }
 
     def to_json(self, **kw: Any) -> str:

@@ -121,3 +121,22 @@ def test_refine_translation_recovers_a_shift_and_keeps_rotation_and_scale():
     assert surface_agreement(X, P, ref, tau) > surface_agreement(X, P, off, tau)
     with pytest.raises(InputError, match="tau"):
         refine_translation(X, P, off, 0.0)
+
+
+def test_turned_pose_turns_about_the_given_up_axis():
+    """A +Z-up CAD turns about +Z (x and y extents swap roles), not about +Y."""
+    rng = np.random.default_rng(3)
+    from sufleca.geometry.transforms import random_rotation
+
+    T = Transform9D(random_rotation(rng), rng.normal(size=3), np.array([1.1, 0.8, 1.3]))
+    lo, hi = np.array([-0.2, -0.5, 0.0]), np.array([0.4, 0.3, 1.0])
+    Tk = turned_pose(T, 1, lo, hi, np.array([0.0, 0.0, 1.0]))
+    # the CAD's up axis maps to the same camera direction: the turn is about it
+    np.testing.assert_allclose(Tk.R @ [0, 0, 1], T.R @ [0, 0, 1], atol=1e-12)
+    ext = hi - lo
+    np.testing.assert_allclose(Tk.s, [T.s[1] * ext[1] / ext[0], T.s[0] * ext[0] / ext[1], T.s[2]])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    a, b = T.apply(corners), Tk.apply(corners)
+    np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-9)  # the same posed box
+    with pytest.raises(InputError, match="up_cad"):
+        turned_pose(T, 1, lo, hi, np.array([0.0, 0.7, 0.7]))

@@ -136,4 +136,8 @@ def summary_line(result) -> str:
     if unc is not None:
         line += (f"  std rot {np.max(unc.rotation_deg):.1f} deg, t {np.max(unc.translation_cm):.1f} cm, "
                  f"s {np.max(unc.scale_pct):.1f} %")
+    if result.ok and result.confident is False:
+        ver = result.diagnostics.get("verification") or {}
+        line += (f"  NOT CONFIDENT (the render explains {100 * ver.get('depth_agreement', 0):.0f}% of the observed "
+                 f"depth, {100 * ver.get('free_space', 0):.0f}% of it lies in free space)")
     return line

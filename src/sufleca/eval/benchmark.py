@@ -91,10 +91,13 @@ VARIANTS: dict[str, Variant] = {
                                 description="mutual NN, no filter + verification"),
     "mutual_knn_verify": Variant("mutual_knn_verify", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF},
                                  description="mutual k-NN, no filter + verification"),
-    "full": Variant("full", {}, description="mutual k-NN + filter + verification (the default)"),
+    "full": Variant("full", {}, description="mutual k-NN + filter + render-and-compare verification (the default)"),
+    "points": Variant("points", {"verify": {"mode": "points"}},
+                      description="mutual k-NN + filter + point-agreement verification (3 views)"),
     "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
-    "turns": Variant("turns", {"verify": {"turns": 2, "free_space_weight": 1.0, "refine_iters": 10}},
-                     description="full + half turns, free space, translation ICP"),
+    "turns": Variant("turns", {"verify": {"mode": "points", "turns": 2, "free_space_weight": 1.0,
+                                          "refine_iters": 10}},
+                     description="points + half turns, free space, translation ICP"),
 }
 # The ablation ladders the report prints: each step adds one stage; the two differ only in verification.
 LADDERS: dict[str, tuple[str, ...]] = {
@@ -372,8 +375,9 @@ def score_variant(gt: Sequence[GTRecord], records: Sequence[Mapping[str, Any]],
             cat_c.append(a)
             inst_c.append(b)
         curves[name] = {"thresholds": [float(t) for t in thresholds], "cat_acc": cat_c, "inst_acc": inst_c}
+    flags = [r.get("diagnostics", {}).get("confident") for r in recs]
     instances = [{"key": g.key, "category": g.category, "status": r.get("status"), "correct": bool(k),
-                  **err.row(i)} for i, (g, r, k) in enumerate(zip(gt, recs, correct))]
+                  "confident": f, **err.row(i)} for i, (g, r, k, f) in enumerate(zip(gt, recs, correct, flags))]
     return {
         "cat_acc": cat_acc,
         "inst_acc": inst_acc,
@@ -384,19 +388,43 @@ def score_variant(gt: Sequence[GTRecord], records: Sequence[Mapping[str, Any]],
         "status_counts": status_counts,
         "config_hash": recs[0].get("config_hash", "") if recs else "",
         "curves": curves,
+        "confidence": confidence_summary(correct, flags),
         "instances": instances,
     }
 
 
+def confidence_summary(correct: Sequence[bool], confident: Sequence[bool | None]) -> dict[str, Any] | None:
+    """How well the ``confident`` flag of aligned instances separates wrong fits from right ones.
+
+    Over the instances with a flag (aligned and verified by render-and-compare): ``n_flagged`` (not
+    confident), ``precision_wrong_when_flagged`` (share of the flagged that are wrong; the target is
+    high), ``share_correct_flagged`` (share of the correct fits that are flagged; the target is low),
+    ``share_wrong_flagged`` (recall of wrong fits). None when no instance carries a flag.
+    """
+    pairs = [(bool(c), bool(f)) for c, f in zip(correct, confident) if f is not None]
+    if not pairs:
+        return None
+    flagged = [c for c, f in pairs if not f]
+    n_correct = sum(c for c, _ in pairs)
+    n_wrong = len(pairs) - n_correct
+    return {"n": len(pairs), "n_flagged": len(flagged),
+            "precision_wrong_when_flagged": (sum(not c for c in flagged) / len(flagged)) if flagged else None,
+            "share_correct_flagged": (sum(flagged) / n_correct) if n_correct else None,
+            "share_wrong_flagged": (sum(not c for c in flagged) / n_wrong) if n_wrong else None}
+
+
 # ---------------------------------------------------------------------------------------------- runner
-def resolve_variants(names: Sequence[str] | None) -> list[Variant]:
-    """Variants by name (all of :data:`VARIANTS` when ``None`` or empty); unknown names fail."""
+def resolve_variants(names: Sequence[str | Variant] | None) -> list[Variant]:
+    """Variants by name (all of :data:`VARIANTS` when ``None`` or empty) or given as ``Variant``s
+    (a settings sweep); unknown names fail; a repeated name counts once."""
     if not names:
         return list(VARIANTS.values())
-    unknown = [n for n in names if n not in VARIANTS]
+    given = {v.name: v for v in names if isinstance(v, Variant)}  # ad-hoc variants (settings sweeps)
+    unknown = [n for n in names if not isinstance(n, Variant) and n not in VARIANTS]
     if unknown:
         raise InputError(f"variant(s) {', '.join(map(repr, unknown))} unknown; choose from {', '.join(VARIANTS)}")
-    return [VARIANTS[n] for n in dict.fromkeys(names)]
+    chosen = [v if isinstance(v, Variant) else VARIANTS[v] for v in names]
+    return list({v.name: given.get(v.name, v) for v in chosen}.values())
 
 
 def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | None = None,

@@ -21,6 +21,22 @@ POSE_PARAMETERS = ("rot_x,rot_y,rot_z (rad, left perturbation about camera axes)
                    "s_x,s_y,s_z (CAD-axis scale)")
 
 
+def pose_jacobian(p: np.ndarray, q: np.ndarray, T: Transform9D) -> tuple[np.ndarray, np.ndarray]:
+    """Per-match Jacobians ``J_i = ∂r_i/∂x = [[u_i]_×, −I₃, −R diag(p_i)]`` (M,3,9) and residuals
+    ``r_i = q_i − R diag(s) p_i − t`` (M,3) of the 9D fit at ``T`` (``fit_score``'s parameters
+    ``x = [δθ, δt, δs]``, left rotation perturbation), for checked (M,3) arrays ``p`` (CAD frame)
+    and ``q`` (camera frame)."""
+    R, s, t = T.R, T.s, T.t
+    u = (p * s) @ R.T  # R S p_i
+    J = np.zeros((len(p), 3, 9))
+    J[:, 0, 1], J[:, 0, 2] = -u[:, 2], u[:, 1]
+    J[:, 1, 0], J[:, 1, 2] = u[:, 2], -u[:, 0]
+    J[:, 2, 0], J[:, 2, 1] = -u[:, 1], u[:, 0]
+    J[:, :, 3:6] = -np.eye(3)
+    J[:, :, 6:9] = -R[None, :, :] * p[:, None, :]
+    return J, q - u - t
+
+
 class _Information(NamedTuple):
     JtJ: np.ndarray  # (9,9) Σ_i J_iᵀ J_i
     logdet: float  # log det Σ_i J_iᵀ J_i
@@ -38,19 +54,8 @@ def _information(p_cad: np.ndarray, q_cam: np.ndarray, T: Transform9D) -> _Infor
     M = p.shape[0]
     if M <= 3:
         return None
-    R, s, t = T.R, T.s, T.t
-    u = (p * s) @ R.T  # R S p_i
-    r = q - u - t
+    J, r = pose_jacobian(p, q, T)
     sigma2 = max(float(np.sum(r * r)) / (3 * M - 9), SIGMA2_FLOOR)
-    J = np.zeros((M, 3, 9))
-    J[:, 0, 1] = -u[:, 2]
-    J[:, 0, 2] = u[:, 1]
-    J[:, 1, 0] = u[:, 2]
-    J[:, 1, 2] = -u[:, 0]
-    J[:, 2, 0] = -u[:, 1]
-    J[:, 2, 1] = u[:, 0]
-    J[:, :, 3:6] = -np.eye(3)
-    J[:, :, 6:9] = -R[None, :, :] * p[:, None, :]
     JtJ = np.einsum("nia,nib->ab", J, J)
     sign, logdet = np.linalg.slogdet(JtJ)
     if sign <= 0 or not math.isfinite(logdet):

@@ -32,6 +32,8 @@ import numpy as np
 from ..errors import InputError
 from ..types import Transform9D
 from .arrays import match_weights, point_pairs
+from .fit_score import pose_jacobian
+from .transforms import rotation_about_axis
 
 # Numerical degeneracy of the single-problem solvers: a centred point set whose thinnest direction
 # is below this fraction of its widest (ratio of singular values) is treated as coplanar/collinear.
@@ -671,3 +673,42 @@ def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     _refit_kernel(M, D, obs, c0, R, s, int(max_iter), float(tol))
     t = q_bar - R @ (s * p_bar)
     return Transform9D(R, t, s)
+
+
+def gauss_newton_plane_step(p_cad: np.ndarray, q_cam: np.ndarray, n_cam: np.ndarray, T: Transform9D,
+                            plane_weight: np.ndarray | float = 1.0,
+                            point_weight: np.ndarray | float = 0.1) -> Transform9D:
+    """One Gauss-Newton step of weighted point-to-plane plus point-to-point 9D alignment.
+
+    p_cad: (N,3) source points, CAD frame; q_cam: (N,3) their targets, camera frame; n_cam: (N,3)
+    unit normals of the posed source surface at ``T(p)``, camera frame; plane_weight, point_weight:
+    scalars or (N,) weights ``a_i, b_i >= 0``. Minimises, linearised at ``T``,
+    ``Σ_i a_i (n_iᵀ r_i)² + b_i ‖r_i‖²`` with ``r_i = q_i − R diag(s) p_i − t`` over
+    ``x = [δθ, δt, δs]`` (the Jacobian ``J_i`` of ``geometry.fit_score.pose_jacobian``):
+    ``(Σ J_iᵀ W_i J_i) δx = −Σ J_iᵀ W_i r_i``, ``W_i = a_i n_i n_iᵀ + b_i I``, then
+    ``R ← exp([δθ]_×) R, t ← t + δt, s ← s + δs``. Sliding along a plane costs nothing, so it
+    converges in a few steps where point-to-point ICP crawls. Returns ``T`` unchanged when the
+    system is singular or the step would make a scale non-positive.
+    """
+    p, q = point_pairs(p_cad, q_cam, "p_cad", "q_cam")
+    n = np.asarray(n_cam, dtype=np.float64)
+    if n.shape != p.shape:
+        raise InputError(f"n_cam: expected shape {p.shape}, got {n.shape}")
+    a = np.broadcast_to(np.asarray(plane_weight, dtype=np.float64), (len(p),))
+    b = np.broadcast_to(np.asarray(point_weight, dtype=np.float64), (len(p),))
+    R, s, t = T.R, T.s, T.t
+    J, r = pose_jacobian(p, q, T)
+    W = a[:, None, None] * (n[:, :, None] * n[:, None, :]) + b[:, None, None] * np.eye(3)[None]  # (N,3,3)
+    WJ = W @ J
+    A = np.einsum("mia,mib->ab", J, WJ)
+    rhs = -np.einsum("mia,mi->a", WJ, r)
+    try:
+        dx = np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(9), rhs)
+    except np.linalg.LinAlgError:
+        return T
+    s_new = s + dx[6:9]
+    if not np.all(np.isfinite(dx)) or np.any(s_new <= 0):
+        return T
+    theta = float(np.linalg.norm(dx[:3]))
+    dR = np.eye(3) if theta < 1e-15 else rotation_about_axis(dx[:3] / theta, theta)
+    return Transform9D(dR @ R, t + dx[3:6], s_new)

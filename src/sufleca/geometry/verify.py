@@ -42,28 +42,36 @@ def surface_agreement(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Tran
     return float(np.mean(np.isfinite(d)))
 
 
-def turned_pose(T_cam_from_cad: Transform9D, quarter_turns: int, lo_cad: np.ndarray, hi_cad: np.ndarray) -> Transform9D:
-    """The pose of the CAD turned by ``quarter_turns`` x 90 degrees about its up axis (+Y) through
-    the centre of its box ``[lo_cad, hi_cad]`` (CAD frame), with the per-axis scale chosen so that the
+def turned_pose(T_cam_from_cad: Transform9D, quarter_turns: int, lo_cad: np.ndarray, hi_cad: np.ndarray,
+                up_cad: np.ndarray | None = None) -> Transform9D:
+    """The pose of the CAD turned by ``quarter_turns`` x 90 degrees about its up axis through the
+    centre of its box ``[lo_cad, hi_cad]`` (CAD frame), with the per-axis scale chosen so that the
     posed box occupies the same region of the camera frame as under ``T_cam_from_cad``.
 
-    A turn of an odd number of quarters exchanges the roles of the CAD's x and z extents: the new x
-    scale is ``s_z * extent_z / extent_x`` (and vice versa), so an observed footprint keeps its size.
-    ``T.apply(P)`` of the box centre is unchanged. Degenerate (zero) extents keep the old scale.
+    up_cad: (3,) the CAD's up direction, a signed coordinate axis (``Mesh.up``; default +Y). A turn
+    of an odd number of quarters exchanges the roles of the two horizontal extents (x and z for a
+    +Y-up CAD, x and y for +Z-up): the new scale of one is ``s_other * extent_other / extent_own``,
+    so an observed footprint keeps its size. ``T.apply(P)`` of the box centre is unchanged.
+    Degenerate (zero) extents keep the old scale.
     """
     lo = np.asarray(lo_cad, dtype=np.float64)
     hi = np.asarray(hi_cad, dtype=np.float64)
     if lo.shape != (3,) or hi.shape != (3,) or np.any(hi < lo):
         raise InputError(f"lo_cad/hi_cad: expected (3,) with hi >= lo, got {lo.tolist()} and {hi.tolist()}")
+    up = np.array([0.0, 1.0, 0.0]) if up_cad is None else np.asarray(up_cad, dtype=np.float64)
+    axis = int(np.argmax(np.abs(up)))
+    if up.shape != (3,) or not np.isclose(abs(up[axis]), 1.0) or np.count_nonzero(up) != 1:
+        raise InputError(f"up_cad: expected a signed coordinate axis, got {up.tolist()}")
     k = int(quarter_turns) % 4
     if k == 0:
         return T_cam_from_cad
     c, s, ext = (lo + hi) / 2, T_cam_from_cad.s, hi - lo
-    Ry = np.rint(rotation_about_axis(np.array([0.0, 1.0, 0.0]), k * np.pi / 2))
+    R_turn = np.rint(rotation_about_axis(up, k * np.pi / 2))
     s_new = s.copy()
-    if k % 2 == 1 and ext[0] > 0 and ext[2] > 0:
-        s_new[0], s_new[2] = s[2] * ext[2] / ext[0], s[0] * ext[0] / ext[2]
-    R_new = T_cam_from_cad.R @ Ry
+    a, b = [i for i in range(3) if i != axis]
+    if k % 2 == 1 and ext[a] > 0 and ext[b] > 0:
+        s_new[a], s_new[b] = s[b] * ext[b] / ext[a], s[a] * ext[a] / ext[b]
+    R_new = T_cam_from_cad.R @ R_turn
     t_new = T_cam_from_cad.apply(c[None])[0] - R_new @ (s_new * c)
     return Transform9D(R_new, t_new, s_new)
 

@@ -1,0 +1,146 @@
+"""The render-and-compare verification stage: hypotheses -> render scores -> refinement -> choice."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ..config import RenderCompareConfig
+from ..geometry.gravity import tilt_deg, upright_pose
+from ..geometry.verify import agreement_threshold, turned_pose
+from ..render.mesh import Mesh
+from ..render.renderer import RenderOutput
+from ..types import Transform9D
+from .crop import CropView
+from .refine import refine_pose
+from .scoring import RenderScore, score_pose
+
+
+@dataclasses.dataclass(frozen=True)
+class Hypothesis:
+    """One candidate pose: the pool view whose fit it came from, its turn about up (degrees), and
+    its render score; ``total`` adds the anisotropy penalty."""
+
+    view: int
+    turn_deg: int
+    T_cam_from_cad: Transform9D
+    score: RenderScore
+    total: float
+    upright: bool = False
+    tilt_deg: float | None = None
+    render: RenderOutput | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"view": int(self.view), "turn_deg": int(self.turn_deg), "upright": bool(self.upright),
+                "tilt_deg": None if self.tilt_deg is None else round(self.tilt_deg, 3),
+                "total": None if not math.isfinite(self.total) else round(self.total, 6), **self.score.to_dict()}
+
+
+@dataclasses.dataclass(frozen=True)
+class VerificationOutcome:
+    """What the stage chose: the hypothesis, its refined pose and score, and what it took."""
+
+    chosen: Hypothesis
+    T_cam_from_cad: Transform9D
+    score: RenderScore
+    total: float
+    refine_steps: int
+    n_renders: int
+    tau: float
+    confident: bool
+    hypotheses: tuple[Hypothesis, ...]
+    up_cam: np.ndarray | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``verification`` block of ``result.json``."""
+        return {"mode": "render", "view": int(self.chosen.view), "turn_deg": int(self.chosen.turn_deg),
+                "upright": bool(self.chosen.upright),
+                "up_cam": None if self.up_cam is None else [round(float(x), 6) for x in self.up_cam],
+                **self.score.to_dict(), "total": None if not math.isfinite(self.total) else round(self.total, 6),
+                "before_refinement": self.chosen.score.to_dict(), "refine_steps": int(self.refine_steps),
+                "n_renders": int(self.n_renders), "tau_m": round(self.tau, 6), "confident": bool(self.confident),
+                "hypotheses": [h.to_dict() for h in self.hypotheses]}
+
+
+def anisotropy(s: np.ndarray) -> float:
+    """``log(max s / min s)`` of a per-axis scale (3,): 0 for a uniformly scaled CAD."""
+    s = np.asarray(s, dtype=np.float64)
+    return float(np.log(s.max() / s.min())) if s.min() > 0 else math.inf
+
+
+def _weights(cfg: RenderCompareConfig) -> tuple[float, float, float]:
+    return cfg.depth_weight, cfg.silhouette_weight, cfg.free_space_weight
+
+
+def _even(X: np.ndarray, n: int) -> np.ndarray:
+    return X if len(X) <= n else X[np.linspace(0, len(X) - 1, n).astype(np.int64)]
+
+
+def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: CropView, X_obs_cam: np.ndarray,
+                  cfg: RenderCompareConfig, scale_bounds: tuple[float, float, float],
+                  up_cam: np.ndarray | None = None) -> VerificationOutcome | None:
+    """Choose among the turned correspondence fits by render-and-compare, refine the best few.
+
+    fits: (pool view, ``T_cam_from_cad``) of each successful fit, best-ranked view first. Every fit is
+    turned by ``k * 360 / cfg.turns`` degrees about ``mesh.up`` (``geometry.verify.turned_pose``),
+    rendered and scored (``scoring``); the ``cfg.refine_top`` best by total score with distinct
+    scores (turns of a symmetric shape render alike) are refined (``refine.refine_pose``) and the
+    best total wins. Ties keep the earlier hypothesis (the best view's own pose first). With
+    ``up_cam`` (the scene's up, camera frame) every fit also comes tilted upright
+    (``geometry.gravity.upright_pose``) and every total loses ``cfg.tilt_weight * tilt / 90``.
+    Returns None when there is no fit. Deterministic.
+    """
+    if not fits:
+        return None
+    X = np.asarray(X_obs_cam, dtype=np.float64)
+    tau = agreement_threshold(X, cfg.tau_rel, cfg.tau_min)
+    X_ref = _even(X, cfg.max_observed_points)
+    weights = _weights(cfg)
+    lo, hi = mesh.bounds
+    step = 4 // cfg.turns
+    hyps: list[Hypothesis] = []
+
+    def penalty(T: Transform9D) -> tuple[float, float | None]:
+        tilt = None if up_cam is None else tilt_deg(T, mesh.up, up_cam)
+        return cfg.anisotropy_weight * anisotropy(T.s) + (0.0 if tilt is None else cfg.tilt_weight * tilt / 90.0), tilt
+
+    bases = [(v, T, False) for v, T in fits]
+    if up_cam is not None:
+        bases += [(v, upright_pose(T, mesh.up, up_cam, (lo + hi) / 2), True) for v, T in fits
+                  if tilt_deg(T, mesh.up, up_cam) > 1.0]
+    for v, T, upright in bases:
+        for k in range(0, 4, step):
+            Tk = turned_pose(T, k, lo, hi, mesh.up)
+            sc, out = score_pose(mesh, Tk, view, tau, weights)
+            pen, tilt = penalty(Tk)
+            hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
+    n_renders = len(hyps)
+    order = sorted(range(len(hyps)), key=lambda i: (-hyps[i].total, i))  # stable: earlier wins ties
+    best_i = order[0]
+    best_T, best_score, best_total, best_steps = hyps[best_i].T_cam_from_cad, hyps[best_i].score, \
+        hyps[best_i].total, 0
+    if cfg.refine_rounds > 0:
+        refined: list[float] = []
+        for i in order:
+            if len(refined) >= cfg.refine_top:
+                break
+            h = hyps[i]
+            # a turn of a symmetric box renders the very same depth: refine each distinct render once
+            if h.score.failed or any(abs(h.total - t) < 1e-6 for t in refined):
+                continue
+            refined.append(h.total)
+            ref = refine_pose(mesh, h.T_cam_from_cad, h.score, h.render, view, X_ref, tau, weights,
+                              cfg.refine_rounds, cfg.icp_steps, scale_bounds)
+            n_renders += ref.renders
+            total = ref.score.score - penalty(ref.T_cam_from_cad)[0]
+            if total > best_total + 1e-9:
+                best_i, best_T, best_score, best_total, best_steps = i, ref.T_cam_from_cad, ref.score, total, ref.steps
+    confident = (not best_score.failed and best_score.depth_agreement >= cfg.confident_depth
+                 and best_score.free_space <= cfg.confident_free_space)
+    kept = tuple(dataclasses.replace(h, render=None) for h in hyps)
+    return VerificationOutcome(kept[best_i], best_T, best_score, best_total, best_steps, n_renders, tau,
+                               confident, kept, None if up_cam is None else np.asarray(up_cam, dtype=np.float64))
