@@ -131,7 +131,7 @@ def test_free_space_and_occluders():
     """A pose rendered in front of the observed wall outside the mask scores worse than the truth; an
     occluder in front of the object does not lower the true pose's free-space term."""
     mesh = make_object("cabinet", 2).mesh
-    T_true, mask, depth, X = _scene(mesh)
+    T_true, mask, depth, _ = _scene(mesh)
     view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
     true_score, _ = score_pose(mesh, T_true, view, 0.02, WEIGHTS)
     shifted = Transform9D(T_true.R, T_true.t + np.array([0.25, 0.0, -0.3]), T_true.s)  # sideways, nearer
