@@ -1,4 +1,4 @@
-"""Frozen, validated configurations with the paper's defaults (METHOD.md §4–§5).
+"""Frozen, validated configurations with the paper's defaults (docs/method.md).
 
 Every stage of the pipeline reads one of these dataclasses. ``from_dict`` builds a config from a
 plain mapping (YAML, JSON) and rejects unknown keys with a message naming the key and the valid
@@ -83,7 +83,7 @@ class ConfigBase:
 
 @dataclasses.dataclass(frozen=True)
 class LiftConfig(ConfigBase):
-    """METHOD §5.1: lifting masked depth and cleaning it."""
+    """docs/method.md step 1: lifting masked depth and cleaning it."""
 
     max_depth: float = 5.0  # metres; valid depth is 0 < z <= max_depth
     iqr_k: float = 1.5  # keep depths in [Q1 - k IQR, Q3 + k IQR]
@@ -104,7 +104,7 @@ class LiftConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class SamplingConfig(ConfigBase):
-    """METHOD §5.3–5.4: farthest point sampling of the target points."""
+    """docs/method.md steps 3-5: farthest point sampling of the target points."""
 
     n_target: int = 1024  # FPS target points used for matching
     n_select: int = 512  # FPS target points used for render selection
@@ -121,7 +121,7 @@ MATCHERS = ("nn", "mutual_nn", "mutual_knn")
 
 @dataclasses.dataclass(frozen=True)
 class MatcherConfig(ConfigBase):
-    """METHOD §5.5 and supplement C: descriptor matching."""
+    """docs/method.md step 6 and supplement C: descriptor matching."""
 
     method: str = "mutual_knn"  # one of MATCHERS
     k: int = 12  # mutual k-NN neighbourhood
@@ -145,7 +145,7 @@ class MatcherConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class FilterConfig(ConfigBase):
-    """METHOD §5.6–5.9: scale mode, consensus graph, bounded maximum clique, gate."""
+    """docs/method.md step 7: scale mode, consensus graph, bounded maximum clique, gate."""
 
     enabled: bool = True
     n_bins: int = 60  # histogram bins of the pairwise log-scale ratio
@@ -165,7 +165,7 @@ class FilterConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class RansacConfig(ConfigBase):
-    """METHOD §5.10: robust 9D fit with a final weighted refit."""
+    """docs/method.md step 8: robust 9D fit with a final weighted refit."""
 
     sample_size: int = 4  # minimal sample (>= 4; the release uses 7)
     sampling: str = "prosac"  # "prosac" (ordered by match weight) or "uniform"
@@ -207,14 +207,14 @@ class RansacConfig(ConfigBase):
         _check(self.max_refit_rounds >= 1, n, "max_refit_rounds", self.max_refit_rounds, "must be >= 1")
 
 
-# METHOD §4: the six fixed views (degrees).
+# docs/method.md step 0: the six fixed views (degrees).
 VIEW_AZIMUTHS_DEG = (18.0, 82.0, 146.0, 211.0, 287.0, 332.0)
 VIEW_POLARS_DEG = (58.0, 63.0, 56.0, 61.0, 54.0, 60.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class ViewsConfig(ConfigBase):
-    """METHOD §4: the render views of a CAD (azimuth / polar angle from the up axis)."""
+    """docs/method.md step 0: the render views of a CAD (azimuth / polar angle from the up axis)."""
 
     azimuths_deg: tuple[float, ...] = VIEW_AZIMUTHS_DEG
     polars_deg: tuple[float, ...] = VIEW_POLARS_DEG
@@ -237,7 +237,7 @@ class ViewsConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class PoolConfig(ConfigBase):
-    """METHOD §4: what a render pool stores per view."""
+    """docs/method.md step 0: what a render pool stores per view."""
 
     views: ViewsConfig = dataclasses.field(default_factory=ViewsConfig)
     n_select_points: int = 512  # FPS points whose descriptors serve render selection
@@ -384,7 +384,7 @@ class VerifyConfig(ConfigBase):
 
 @dataclasses.dataclass(frozen=True)
 class AlignerConfig(ConfigBase):
-    """The whole alignment of one instance (METHOD §5), stage by stage."""
+    """The whole alignment of one instance (docs/method.md), stage by stage."""
 
     lift: LiftConfig = dataclasses.field(default_factory=LiftConfig)
     sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)

@@ -1,4 +1,4 @@
-"""The Aligner: METHOD §5 steps 1–11 composed, each stage chosen by ``AlignerConfig``.
+"""The Aligner: docs/method.md composed, each stage chosen by ``AlignerConfig``.
 
 ::
 
@@ -367,7 +367,7 @@ class Aligner:
                               f"{cfg.ransac.sample_size}", timer, diag, view=best, n_correspondences=len(corr))
 
         # 10. robust 9D fit with refit
-        # weights = similarities (METHOD §5.5); a mutual k-NN pair can have a negative cosine, which
+        # weights = similarities (docs/method.md step 6); a mutual k-NN pair can have a negative cosine, which
         # carries no weight but must not be an error: floor them at a tiny positive weight
         rr = ransac_9d(corr.q_cam, corr.p_cad, np.maximum(corr.weights, MIN_MATCH_WEIGHT), cfg.ransac)
         diag.update({"ransac_iterations": int(rr.n_iterations), "inlier_threshold": float(rr.threshold)})

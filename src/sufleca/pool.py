@@ -1,4 +1,4 @@
-"""Render pools: per CAD, the descriptors and CAD-frame points of its fixed views (METHOD §4).
+"""Render pools: per CAD, the descriptors and CAD-frame points of its fixed views (docs/method.md step 0).
 
 A pool holds, per view v: the descriptors of ``n_select_points`` FPS points of the visible surface
 (render selection), and ``n_match_points`` FPS points with their CAD-frame coordinates and

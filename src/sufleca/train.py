@@ -1,4 +1,4 @@
-"""Training of the feature model with the binned, symmetry-aware NOC loss (METHOD §2).
+"""Training of the feature model with the binned, symmetry-aware NOC loss (docs/method.md, Feature model).
 
 Samples are square crops around each annotated object's input mask (``models.base.square_crop_box``
 with margin 0.15: exactly what the pipeline featurises), resized to the model's input size, with a
@@ -56,7 +56,7 @@ MAX_INSTANCES = 16  # instances per crop that get supervised (the rest of the cr
 class TrainConfig(ConfigBase):
     """Everything one training run depends on (YAML: ``TrainConfig.from_yaml``; unknown keys fail).
 
-    Optimisation defaults are METHOD §2's; ``configs/default.yaml`` sets the values used for the
+    Optimisation defaults are docs/method.md, Feature model's; ``configs/default.yaml`` sets the values used for the
     shipped model. ``warmup_epochs`` may be fractional; ``max_steps`` (tests) caps the run.
     """
 

@@ -1,4 +1,4 @@
-"""Typed values passed between stages (DESIGN.md §3).
+"""Typed values passed between stages (docs/formats.md).
 
 Conventions: column vectors; ``X_cam = R @ diag(s) @ X_cad + t``; metres; camera frame x right,
 y down, z forward (OpenCV); pixel centres at integer coordinates.
@@ -244,10 +244,10 @@ TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "verif
 
 @dataclasses.dataclass
 class AlignmentResult:
-    """The result of aligning one instance (DESIGN.md §3); ``to_dict`` is ``result.json``'s schema.
+    """The result of aligning one instance (docs/formats.md); ``to_dict`` is ``result.json``'s schema.
 
     ``R``, ``t``, ``s`` are ``None`` unless status is "ok". ``fit_score`` is log det of the
-    Fisher information of the fit (METHOD §5.11), ``None`` when undefined. ``diagnostics`` holds
+    Fisher information of the fit (docs/method.md step 9), ``None`` when undefined. ``diagnostics`` holds
     per-stage facts (matcher, filter, view scores, clique size, RANSAC iterations, ...); its
     JSON-serialisable entries go to ``result.json`` (NaN/inf as null), arrays (correspondences,
     inliers, lifted points) stay in memory for visualisation. ``uncertainty`` is the

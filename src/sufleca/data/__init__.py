@@ -2,7 +2,7 @@
 
 Modules: ``procedural`` (parametric meshes of the nine Scan2CAD categories), ``synthetic`` (rooms,
 object placement, cameras, rendering of frames, synthetic counterparts), ``degrade`` (monocular-like
-depth, imperfect masks, inexact CAD), ``noc`` (NOC derivation and verification, METHOD §3) and
+depth, imperfect masks, inexact CAD), ``noc`` (NOC derivation and verification, docs/method.md, Feature model) and
 ``dataset`` (the on-disk format and its reader, :class:`FrameDataset`).
 """
 

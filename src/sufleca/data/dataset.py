@@ -14,7 +14,7 @@ Layout of a dataset folder ``DIR``::
                                        masks        (H,W) uint8 or int32 input instance map
                                                     (degraded masks when the split is), 0 = none
                                        instance_gt  (H,W) uint8 or int32 true visible instance map
-                                       noc_f16_dx   (3,H,W) NOC of the GT CAD surface (METHOD §3) as
+                                       noc_f16_dx   (3,H,W) NOC of the GT CAD surface (docs/method.md, Feature model) as
                                                     float16, NaN where unannotated or rejected
                                      ``*_mm_dx``: depth in millimetres as uint16 (0 = invalid; like
                                      ScanNet's depth PNGs: values are multiples of 1 mm, beyond
@@ -142,7 +142,7 @@ class Frame:
     rgb (H,W,3) uint8; depth (H,W) float32 metres: the INPUT depth (degraded when the split is
     degraded), 0 = invalid; depth_gt (H,W) float32 clean depth; masks (H,W) int32 input instance map
     (degraded when the split is), 0 = none; instance_gt (H,W) int32 true visible instance map;
-    noc (H,W,3) float32 NOC of the GT object surface (METHOD §3), NaN where unannotated/rejected;
+    noc (H,W,3) float32 NOC of the GT object surface (docs/method.md, Feature model), NaN where unannotated/rejected;
     camera: intrinsics; objects: annotated instances; T_world_from_cam: camera pose in the scene
     (rigid) for scene-level evaluation; scene_id: frames of one scene share it and its instance ids.
     """

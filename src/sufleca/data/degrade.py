@@ -77,7 +77,7 @@ class MaskConfig(ConfigBase):
     erode_probability / dilate_probability: chance that a mask is eroded / dilated (else neither).
     radius_px: (min, max) integer radius of the erosion or dilation (disc structuring element).
     occluder_probability: chance that an occluder box cuts away one side of the mask.
-    occluder_keep: fraction of the mask the occluder leaves (METHOD: about 67%).
+    occluder_keep: fraction of the mask the occluder leaves (about 67%).
     min_pixels: masks smaller than this are left unchanged (an erosion would erase them).
     """
 

@@ -1,4 +1,4 @@
-"""Normalised object coordinates (NOCs) and their derivation from posed depth (METHOD §3).
+"""Normalised object coordinates (NOCs) and their derivation from posed depth (docs/method.md, Feature model).
 
 NOC convention (NOCS, Wang et al. 2019): ``N = (X_cad - c) / l + 0.5`` with ``c`` the centre of the
 CAD mesh's axis-aligned bounding box and ``l`` its largest extent, so the object lies in
@@ -119,5 +119,5 @@ def annotated_fraction(noc: np.ndarray) -> float:
 
 
 def keep_frame(noc: np.ndarray, min_fraction: float = MIN_ANNOTATED_FRACTION) -> bool:
-    """True when at least ``min_fraction`` of the pixels are annotated (METHOD §3: 2.5%)."""
+    """True when at least ``min_fraction`` of the pixels are annotated (docs/method.md, Feature model: 2.5%)."""
     return annotated_fraction(noc) >= min_fraction

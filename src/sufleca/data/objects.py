@@ -1,6 +1,6 @@
-"""Object-centric training renders: one procedural object at a time, NOC-annotated (METHOD §2).
+"""Object-centric training renders: one procedural object at a time, NOC-annotated (docs/method.md, Feature model).
 
-METHOD §2 observes that a small CNN trained from scratch on renders of single objects learns NOCs
+docs/method.md, Feature model observes that a small CNN trained from scratch on renders of single objects learns NOCs
 (median 0.069 on held-out objects in 30 CPU minutes), while the cluttered, occluded room crops of
 ``data.synthetic`` alone teach it little more than the up axis. These renders are the easy half
 of the default model's curriculum; the room crops are the other half.

@@ -10,10 +10,10 @@ point at the centre), 1.2-1.7 m high, looking slightly down at the objects, whic
 
 - :func:`make_scene` (seed, :class:`SceneConfig`) -> :class:`Scene` (room, objects, camera views);
 - :func:`render_frame` (scene, renderer, view) -> :class:`~sufleca.data.dataset.Frame` with GT
-  depth, instance map, verified NOCs (METHOD §3), degraded inputs when asked;
+  depth, instance map, verified NOCs (docs/method.md, Feature model), degraded inputs when asked;
 - :func:`make_counterpart` (scene, seed): the same objects at the same poses over random
   backgrounds with new colours/textures, occasionally an object swapped for a similar instance of
-  its category (METHOD §3 "synthetic counterparts");
+  its category (docs/method.md, Feature model "synthetic counterparts");
 - :func:`make_dataset`: the whole ``sufleca data make`` job (splits, workers, files on disk).
 """
 
@@ -479,7 +479,7 @@ def _random_background(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
 
 def make_counterpart(scene: Scene, seed: int | Sequence[int], swap_probability: float = 0.2,
                      textured_probability: float = 0.5, n_candidates: int = 8) -> Scene:
-    """The synthetic counterpart of ``scene`` (METHOD §3): the same views and object poses, no room
+    """The synthetic counterpart of ``scene`` (docs/method.md, Feature model): the same views and object poses, no room
     but a random background per view, procedural objects re-coloured (new appearance seed, textured
     with ``textured_probability``) and, with ``swap_probability``, swapped for the most similar of
     ``n_candidates`` other instances of the category (closest box aspect), posed to fill the same box
@@ -563,7 +563,7 @@ def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0,
     GT: ``depth_gt`` and ``instance_gt`` from the render (room surfaces are depth, not instances);
     per instance with at least ``min_object_pixels`` visible pixels an :class:`ObjectAnnotation`
     (pose ``T_cam_from_cad = T_cam_from_world ∘ T_world_from_cad``) and NOCs derived from
-    ``depth_gt`` (METHOD §3), kept where they verify against the rendered NOCs. Inputs: ``depth``
+    ``depth_gt`` (docs/method.md, Feature model), kept where they verify against the rendered NOCs. Inputs: ``depth``
     and ``masks`` are degraded per ``degrade`` (seeded by ``seed``), else copies of the GT.
     ``visibility_renderer`` (a renderer ``config.visibility_downscale`` times smaller) measures the
     visible fractions; without it they are measured at full size. ``background``: (H,W,3) uint8 to

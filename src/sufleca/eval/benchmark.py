@@ -20,10 +20,10 @@ Two phases, as in glue-factory's ``eval_pipeline``:
 Each instance is aligned with its own (GT or degraded) input mask, so there are no duplicates and
 matching is one to one: the scene-level NMS of ``protocol`` is not needed here.
 
-Variants (:data:`VARIANTS`, METHOD §8's ablation): ``nn``, ``mutual_nn``, ``mutual_knn`` (matchers,
+Variants (:data:`VARIANTS`, the paper's headline figures's ablation): ``nn``, ``mutual_nn``, ``mutual_knn`` (matchers,
 geometric filter off), ``full`` (mutual k-NN + filter + our geometric verification over the
 3 best views, the default ``AlignerConfig``) on the model under test, and ``untrained`` (the full method on an untrained
-encoder of the same architecture); ``paper`` (verification off: METHOD §5 as written),
+encoder of the same architecture); ``paper`` (verification off: docs/method.md as written),
 ``turns`` adds the half-turn hypotheses, the free-space term and the translation ICP.
 """
 
@@ -50,7 +50,7 @@ from .errors import AccuracyConfig, PoseErrors, pose_errors
 from .protocol import summarize_accuracy
 
 EXPORT_FORMAT = "sufleca-export"
-THRESHOLDS = tuple(range(5, 41))  # cm, degrees, percent (METHOD §6)
+THRESHOLDS = tuple(range(5, 41))  # cm, degrees, percent (docs/conventions.md, Error metrics)
 ON_STALE = ("rebuild", "error")
 
 
@@ -271,7 +271,7 @@ def export_predictions(dataset: Any, aligner: AlignerLike, variant: str, path: s
     for g in todo:
         by_frame.setdefault(g.frame_index, []).append(g)
     if todo and hasattr(aligner, "pool_for"):
-        # the render pools are an offline step (METHOD §4): build them before any timed alignment
+        # the render pools are an offline step (docs/method.md step 0): build them before any timed alignment
         meshes = sorted({g.mesh_file for g in todo})
         for mf in tqdm(meshes, desc=f"render pools {variant}", unit="cad", disable=not progress, file=sys.stderr):
             aligner.pool_for(dataset.load_mesh(mf))

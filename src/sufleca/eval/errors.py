@@ -1,4 +1,4 @@
-"""Per-instance pose errors and the 20 cm / 20° / 20% correctness test (METHOD §6).
+"""Per-instance pose errors and the 20 cm / 20° / 20% correctness test (docs/conventions.md, Error metrics).
 
 All functions are vectorised over N instances. Poses are ``Transform9D`` (``X_to = R diag(s) X_from
 + t``); the errors compare a prediction with the ground truth expressed in the same frames (e.g.
@@ -42,7 +42,7 @@ SCALE_ERRORS = ("scan2cad", "release")
 
 @dataclasses.dataclass(frozen=True)
 class AccuracyConfig(ConfigBase):
-    """Thresholds of the correctness test and the conventions of the errors (METHOD §6)."""
+    """Thresholds of the correctness test and the conventions of the errors (docs/conventions.md, Error metrics)."""
 
     max_translation_m: float = 0.20  # correct when ‖t − t_gt‖ ≤ this (metres)
     max_rotation_deg: float = 20.0  # ... and the symmetric rotation error ≤ this (degrees)

@@ -1,4 +1,4 @@
-"""Geometric metrics without a canonical object frame (CO3D; paper supplement, METHOD §6).
+"""Geometric metrics without a canonical object frame (CO3D; paper supplement, docs/conventions.md, Error metrics).
 
 Both geometries are compared in one frame (e.g. the world frame: the predicted CAD under
 ``T_world_from_cad_pred``, the GT geometry under its own pose):

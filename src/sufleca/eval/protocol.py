@@ -1,4 +1,4 @@
-"""Scene-level evaluation: the Vid2CAD protocol (METHOD §6) and the scan-level Scan2CAD matching.
+"""Scene-level evaluation: the Vid2CAD protocol (docs/conventions.md, Error metrics) and the scan-level Scan2CAD matching.
 
 Scene level (ScanNet25k, ROCA's reference evaluator of the Vid2CAD protocol):
 
@@ -119,7 +119,7 @@ class FramePrediction:
 
 @dataclasses.dataclass(frozen=True)
 class ProtocolConfig(ConfigBase):
-    """Settings of the scene-level protocol (defaults: ROCA's Vid2CAD evaluator, METHOD §6)."""
+    """Settings of the scene-level protocol (defaults: ROCA's Vid2CAD evaluator, docs/conventions.md, Error metrics)."""
 
     accuracy: AccuracyConfig = dataclasses.field(default_factory=AccuracyConfig)
     ranking: str = "mixed"  # one of RANKINGS

@@ -1,4 +1,4 @@
-"""Readers for Scan2CAD annotations and for predictions to evaluate (METHOD §6).
+"""Readers for Scan2CAD annotations and for predictions to evaluate (docs/conventions.md, Error metrics).
 
 **Annotations** (``full_annotations.json``): a list of scans, each
 ``{"id_scan", "trs": {"translation": [3], "rotation": [qw,qx,qy,qz], "scale": [3]},

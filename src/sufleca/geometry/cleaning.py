@@ -1,4 +1,4 @@
-"""Lift the masked depth of one instance to camera-frame points and clean them (METHOD §5.1)."""
+"""Lift the masked depth of one instance to camera-frame points and clean them (docs/method.md step 1)."""
 
 from __future__ import annotations
 

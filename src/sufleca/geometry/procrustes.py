@@ -9,7 +9,7 @@ Solvers
 - ``umeyama``: weighted least-squares similarity (isotropic scale) or rigid transform, closed form
   (Umeyama, "Least-squares estimation of transformation parameters between two point patterns",
   TPAMI 1991), reflection fixed.
-- ``fit_anisotropic`` / ``fit_anisotropic_batch``: the linear 9D solver of METHOD §5.10, used as
+- ``fit_anisotropic`` / ``fit_anisotropic_batch``: the linear 9D solver of docs/method.md step 8, used as
   the minimal solver of the RANSAC (>= 4 points): the least-squares linear map
   ``A = (Q Pᵀ)(P Pᵀ)⁻¹`` of the centred points, ``R`` the rotation of A's polar decomposition
   (reflection fixed), ``s_k = Σ_i (Rᵀ q_i)_k p_ik / Σ_i p_ik²`` and ``t = q̄ − R S p̄``. It is exact on
@@ -370,7 +370,7 @@ def umeyama(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
 
 def fit_anisotropic_batch(P: np.ndarray, Q: np.ndarray, tol: float = DEFAULT_DEGENERACY_TOL
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Linear 9D solver (METHOD §5.10) for B problems of m >= 4 correspondences each.
+    """Linear 9D solver (docs/method.md step 8) for B problems of m >= 4 correspondences each.
 
     P: (B,m,3) source points (CAD frame); Q: (B,m,3) target points (camera frame); convention
     ``Q[b] ≈ R[b] diag(s[b]) P[b] + t[b]``. Returns ``R (B,3,3), s (B,3), t (B,3), valid (B,) bool``;
@@ -419,7 +419,7 @@ def fit_anisotropic_samples(p: np.ndarray, q: np.ndarray, samples: np.ndarray,
 
 def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
                     tol: float = DEFAULT_DEGENERACY_TOL) -> Transform9D | None:
-    """Weighted linear 9D solver (METHOD §5.10): ``q ≈ R diag(s) p + t`` from >= 4 points.
+    """Weighted linear 9D solver (docs/method.md step 8): ``q ≈ R diag(s) p + t`` from >= 4 points.
 
     p: (N,3) source points, CAD frame; q: (N,3) target points, camera frame; w: (N,) weights >= 0
     (None: all 1). On the weighted-centred points ``p̃, q̃``: ``A = (Σ w q̃ p̃ᵀ)(Σ w p̃ p̃ᵀ)⁻¹``;

@@ -1,6 +1,6 @@
-"""Geometric verification of a 9D pose against the observed points (our addition to METHOD §5).
+"""Geometric verification of a 9D pose against the observed points (our addition to docs/method.md).
 
-The render selection of METHOD §5.4 commits to one view. Descriptors that confuse an object's
+The render selection of docs/method.md step 5 commits to one view. Descriptors that confuse an object's
 front with its back (a weak or untrained model, near-symmetric shapes) then give a consistent but
 turned pose. With ``VerifyConfig.n_views > 1`` the aligner fits the best few views and keeps the
 pose whose posed CAD surface explains most of the observed points: the agreement below.

@@ -1,4 +1,4 @@
-"""Correspondences between target and source points (METHOD §5.4–5.9).
+"""Correspondences between target and source points (docs/method.md steps 5-7).
 
 - ``select_view``: render selection, the view whose descriptors best cover the target's;
 - ``match``: putative correspondences (mutual k-NN by default; mutual NN and NN baselines);

@@ -1,6 +1,6 @@
 """Maximum clique by branch and bound with a greedy-colouring bound, under an expansion budget.
 
-METHOD §5.8: the consensus graph of the putative correspondences is searched for its maximum
+docs/method.md step 7: the consensus graph of the putative correspondences is searched for its maximum
 clique. The search follows Tomita and Seki's MCQ (2003) in the bitset form of San Segundo's BBMC
 (2011):
 

@@ -1,4 +1,4 @@
-"""Geometric consistency of putative correspondences (METHOD §5.6, §5.7, §5.9).
+"""Geometric consistency of putative correspondences (docs/method.md step 7, §5.7, §5.9).
 
 Correspondences (q_i, p_i), q_i in the camera frame and p_i in the CAD frame, related by the
 unknown ``q = R diag(s) p + t``. For a pair (i, j), ``‖q_i − q_j‖² = Σ_k s_k² Δ_k²`` with
@@ -140,7 +140,7 @@ def _check_scale_beta(scale: float, beta: float) -> None:
 
 
 def scale_mode(q: np.ndarray, p: np.ndarray, n_bins: int = 60) -> float | None:
-    """Dominant isotropic scale ŝ between matched point sets (METHOD §5.6).
+    """Dominant isotropic scale ŝ between matched point sets (docs/method.md step 7).
 
     Args:
         q: (N,3) target points (camera frame); p: (N,3) matched source points (CAD frame).
@@ -160,7 +160,7 @@ def scale_mode(q: np.ndarray, p: np.ndarray, n_bins: int = 60) -> float | None:
 
 
 def consensus_graph(q: np.ndarray, p: np.ndarray, scale: float, beta: float) -> np.ndarray:
-    """Consensus graph of correspondences under the isotropic scale ``scale`` (METHOD §5.7).
+    """Consensus graph of correspondences under the isotropic scale ``scale`` (docs/method.md step 7).
 
     Args:
         q: (N,3) target points; p: (N,3) source points; scale: ŝ > 0; beta: relative tolerance > 0.
@@ -210,7 +210,7 @@ def agreement(adj: np.ndarray, clique_idx: np.ndarray) -> np.ndarray:
 
 
 def gate(adj: np.ndarray, clique_idx: np.ndarray, delta: float, min_gated: int = 7) -> np.ndarray:
-    """Correspondences agreeing with the clique (METHOD §5.9).
+    """Correspondences agreeing with the clique (docs/method.md step 7).
 
     The gated set is {i : e_i >= delta} over all nodes, e_i from ``agreement``. It is applied only
     when at least ``min_gated`` nodes survive; otherwise the gate is not applied and every node is
@@ -235,7 +235,7 @@ def gate(adj: np.ndarray, clique_idx: np.ndarray, delta: float, min_gated: int =
 
 def filter_correspondences(corr: Correspondences, cfg: FilterConfig | None = None
                            ) -> tuple[Correspondences, FilterInfo]:
-    """Scale mode, consensus graph, bounded maximum clique and gate (METHOD §5.6–5.9).
+    """Scale mode, consensus graph, bounded maximum clique and gate (docs/method.md step 7).
 
     Args:
         corr: putative correspondences (``q_cam`` (N,3) camera frame, ``p_cad`` (N,3) CAD frame).

@@ -1,8 +1,8 @@
 """Descriptor matching between target (image) and source (render) points.
 
-METHOD §5.5 and supplement C. Three matchers, chosen by ``MatcherConfig.method``:
+docs/method.md step 6 and supplement C. Three matchers, chosen by ``MatcherConfig.method``:
 
-- ``"mutual_knn"`` (default, METHOD §5.5): keep (i, j) when source j is among the k most similar
+- ``"mutual_knn"`` (default, docs/method.md step 6): keep (i, j) when source j is among the k most similar
   sources of target i *and* target i among the k most similar targets of source j (k = 12); make
   the set one-to-one greedily by descending similarity; if more than M = ``max_matches`` remain,
   keep M by farthest point sampling over their source 3D points ``p_cad``.
@@ -323,7 +323,7 @@ def _nearest_neighbour(t: np.ndarray, s: np.ndarray, min_cosine: float, block_si
 
 def mutual_knn(target_desc: np.ndarray, source_desc: np.ndarray, k: int = 12, block_size: int = 2048,
                one_to_one: bool = True) -> Matches:
-    """Mutual k-nearest neighbours by cosine similarity (METHOD §5.5).
+    """Mutual k-nearest neighbours by cosine similarity (docs/method.md step 6).
 
     Args:
         target_desc: (Nt,D) target (image) descriptors.
@@ -393,7 +393,7 @@ def _fps_cap(m: Matches, p_cad: np.ndarray, cap: int, seed: int) -> Matches:
 
 def match(target_desc: np.ndarray, source_desc: np.ndarray, q_cam: np.ndarray, p_cad: np.ndarray,
           cfg: MatcherConfig | None = None) -> Correspondences:
-    """Putative correspondences between target and source points (METHOD §5.5, supplement C).
+    """Putative correspondences between target and source points (docs/method.md step 6, supplement C).
 
     Args:
         target_desc: (Nt,D) descriptors of the target points (unit rows expected; normalised here).

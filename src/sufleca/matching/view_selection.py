@@ -1,4 +1,4 @@
-"""Render selection (METHOD §5.4): the pre-rendered view whose descriptors best cover the target's.
+"""Render selection (docs/method.md step 5): the pre-rendered view whose descriptors best cover the target's.
 
     V* = argmax_V  (1/|Q|) sum_{q in Q}  max_{p in V}  f_I(q) . f_V(p)
 
@@ -64,7 +64,7 @@ def view_scores(target_desc: np.ndarray, view_descs: np.ndarray | Sequence[np.nd
 
 def select_view(target_desc: np.ndarray, view_descs: np.ndarray | Sequence[np.ndarray]
                 ) -> tuple[int, np.ndarray]:
-    """The view V* maximising the mean nearest-neighbour similarity (METHOD §5.4).
+    """The view V* maximising the mean nearest-neighbour similarity (docs/method.md step 5).
 
     Args:
         target_desc: (Nt,D) target descriptors, unit rows (e.g. the 512 FPS target points).

@@ -1,4 +1,4 @@
-"""DPT fusion head (Ranftl et al. 2021) producing dense descriptors (METHOD §2).
+"""DPT fusion head (Ranftl et al. 2021) producing dense descriptors (docs/method.md, Feature model).
 
 Per tap a 1x1 projection to ``hidden`` channels and a resample; for a ViT (all taps on the patch
 grid) the resample factors are x4, x2, x1, x0.5 (transposed convs, identity, strided conv), for a CNN
@@ -29,7 +29,7 @@ def _norm(kind: str, c: int) -> nn.Module:
 
 class ResidualUnit(nn.Module):
     """x + conv(relu(norm(conv(relu(norm(x)))))) with 3x3 convs (pre-activation); norm is
-    GroupNorm (``"group"``, METHOD §2) or BatchNorm (``"batch"``)."""
+    GroupNorm (``"group"``, docs/method.md, Feature model) or BatchNorm (``"batch"``)."""
 
     def __init__(self, c: int, norm: str = "group"):
         super().__init__()

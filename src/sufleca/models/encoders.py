@@ -1,4 +1,4 @@
-"""Image encoders giving four feature taps for the DPT head (METHOD §2).
+"""Image encoders giving four feature taps for the DPT head (docs/method.md, Feature model).
 
 Two families:
 
@@ -71,7 +71,7 @@ class ViTSpec:
     hf_id: str | None = None  # a transformers hub id, when one exists
 
 
-# The paper's encoders (METHOD §2). DUNE and DINOv2-reg share the architecture.
+# The paper's encoders (docs/method.md, Feature model). DUNE and DINOv2-reg share the architecture.
 VIT_SPECS: dict[str, ViTSpec] = {
     "dune_vitb14_448": ViTSpec("dinov2_reg", 768, 12, 12, 14, 448, hub=("naver/dune", "dune_vitbase_14_448_encoder")),
     "dune_vits14_448": ViTSpec("dinov2_reg", 384, 12, 6, 14, 448, hub=("naver/dune", "dune_vitsmall_14_448_encoder")),

@@ -1,6 +1,6 @@
 """The feature model: encoder + DPT head (+ NOC head in training), its variants, saving and loading.
 
-Variants (``VARIANTS``; METHOD §2):
+Variants (``VARIANTS``; docs/method.md, Feature model):
 
 - ``base``: frozen DUNE ViT-B/14 at 448 (32 x 32 patches), DPT to dim 384 at 128 x 128, m = 64 bins.
 - ``s``: frozen DUNE ViT-S/14 at 448, dim 256, m = 50.
@@ -61,7 +61,7 @@ class FeatureModelConfig(ConfigBase):
     hidden: DPT fusion channels; noc_hidden: NOC head hidden channels; cnn_channels / cnn_blocks:
     the small CNN's stages; encoder_weights: a local pretrained-encoder file loaded at construction
     (ViT encoders; ``None`` leaves them as built, e.g. when a full model file follows); norm: the
-    small CNN's and DPT head's normalisation, ``"group"`` (METHOD §2) or ``"batch"`` (trains faster
+    small CNN's and DPT head's normalisation, ``"group"`` (docs/method.md, Feature model) or ``"batch"`` (trains faster
     from scratch); noc_input: what the NOC head reads, the unit ``"descriptors"`` or the raw DPT
     ``"features"`` before normalisation (an easier path for the gradient from scratch).
     """

@@ -1,4 +1,4 @@
-"""Binned NOC head and its symmetry-aware loss (METHOD §2; training only).
+"""Binned NOC head and its symmetry-aware loss (docs/method.md, Feature model; training only).
 
 The head maps descriptors to ``3 x m`` logits: each NOC axis is split into ``m`` uniform bins over
 [0, 1] and the prediction is the expectation of the bin centres under the softmax. The loss is

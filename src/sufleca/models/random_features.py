@@ -1,7 +1,7 @@
 """A training-free dense featuriser: fixed random projections of RGB patches.
 
 Deterministic for a given seed, with no learnt weights: the test double for render-pool and
-pipeline tests, and the documented "no learning" baseline (METHOD §2 reports raw RGB patches at
+pipeline tests, and the documented "no learning" baseline (docs/method.md, Feature model reports raw RGB patches at
 22% correct matches where a trained model reaches 85%).
 
 For each pixel of the image resized to ``input_size`` x ``input_size``: the ``patch_size`` x

@@ -1,4 +1,4 @@
-"""The fixed render views of a CAD (METHOD §4) and a general OpenCV look-at.
+"""The fixed render views of a CAD (docs/method.md step 0) and a general OpenCV look-at.
 
 View v looks from ``o + r d(θ_v, φ_v)`` at the bounding-box centre ``o``, with
 ``d(θ, φ) = sinφ cosθ e1 + sinφ sinθ e2 + cosφ e3`` and ``r = radius_factor ℓ + radius_offset``
@@ -94,7 +94,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> Transform9D:
 
 
 def view_cameras(mesh: Mesh, cfg: ViewsConfig | None = None) -> list[View]:
-    """The views of ``cfg`` (default: METHOD §4's six) around ``mesh``'s bounding box.
+    """The views of ``cfg`` (default: docs/method.md step 0's six) around ``mesh``'s bounding box.
 
     Returns one ``View`` per (azimuth, polar) pair, with ``Camera.from_fov(cfg.fov_y_deg, size,
     size)`` intrinsics and ``T_cam_from_cad`` looking at the box centre from distance

@@ -1,4 +1,4 @@
-"""Zero-shot CAD retrieval (METHOD §7, paper supplement F).
+"""Zero-shot CAD retrieval (docs/method.md, Zero-shot retrieval, paper supplement F).
 
 A CAD library is rendered from 48 grey template views per CAD (``templates``), each featurised by a
 ``DenseFeaturizer`` into on-object patch descriptors and one generalised-mean pooled descriptor

@@ -1,6 +1,6 @@
 """A retrieval head: a small per-patch network over a feature model's descriptors, trained to tell CADs apart.
 
-The feature model's descriptors are trained for NOC regression (METHOD §2): they say where on an
+The feature model's descriptors are trained for NOC regression (docs/method.md, Feature model): they say where on an
 object a patch lies, much less which of several similar CADs of a category it belongs to. The head
 maps each unit descriptor ``x`` (dim ``in_dim``) to ``normalize(W_skip x + MLP(x))`` (dim
 ``out_dim``), applied independently at every patch, and is trained contrastively

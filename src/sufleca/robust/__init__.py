@@ -1,4 +1,4 @@
-"""Robust estimation: the 9D RANSAC with a final weighted refit (METHOD §5.10)."""
+"""Robust estimation: the 9D RANSAC with a final weighted refit (docs/method.md step 8)."""
 
 from .ransac import RansacResult, ransac_9d
 

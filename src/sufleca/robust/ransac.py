@@ -1,6 +1,6 @@
 """Robust 9D fit of 3D-3D matches: RANSAC with batched hypotheses and a final weighted refit.
 
-Convention: ``q_cam ≈ R diag(s) p_cad + t`` (``T_cam_from_cad``), metres. METHOD §5.10 with the
+Convention: ``q_cam ≈ R diag(s) p_cad + t`` (``T_cam_from_cad``), metres. docs/method.md step 8 with the
 changes this project makes: a 4-point minimal sample by default (the release uses 7), a final
 least-squares refit on the inliers, weighted by the match similarities, iterated until the inlier
 set is stable.
@@ -13,7 +13,7 @@ Algorithm (``ransac_9d``)
   samples until the pool holds all matches; ties keep the input order); ``"uniform"`` draws from
   all matches. Without weights sampling is uniform. Samples are drawn without replacement by Floyd's
   algorithm from a ``numpy.random.default_rng(seed)`` stream, so results are deterministic.
-- Hypotheses: the linear solver ``fit_anisotropic_samples`` (METHOD §5.10) on ``batch_size``
+- Hypotheses: the linear solver ``fit_anisotropic_samples`` (docs/method.md step 8) on ``batch_size``
   samples at once; a hypothesis is rejected when a sample is collinear/coplanar (singular-value ratio of the
   centred source or target sample below ``degeneracy_tol``), a scale lies outside
   ``[min_scale, max_scale]`` or ``max(s)/min(s) >= max_aspect``.
