@@ -70,6 +70,12 @@ SWEEP_VARIANTS = [
     _render("render_nosil", "no silhouette term", silhouette_weight=0.0),
     _render("render_upright", "upright prior (up estimated from the depth), no tilt penalty", upright=True),
     _render("render_upright_tilt", "upright prior and tilt penalty 0.5", upright=True, tilt_weight=0.5),
+    Variant("render_views6", {"verify": {"n_views": 6}}, description="all six views fitted"),
+    _render("r_t1_s64", "no turns, 64 px", turns=1, size=64),
+    _render("r_t1_s64_nofree", "no turns, 64 px, no free-space term", turns=1, size=64, free_space_weight=0.0),
+    _render("r_t1_s64_top3", "no turns, 64 px, refine 3", turns=1, size=64, refine_top=3),
+    _render("r_t2_s64_aniso", "half turns, 64 px, anisotropy 0.5", turns=2, size=64, anisotropy_weight=0.5),
+    _render("r_t4_s64_aniso1", "quarter turns, 64 px, anisotropy 1.0", turns=4, size=64, anisotropy_weight=1.0),
 ]
 
 

@@ -217,3 +217,20 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     assert err.rotation_deg[0] < 3 and err.translation_m[0] < 0.02
     data = json.loads(res.to_json())
     assert data["verification"]["mode"] == "render" and data["confident"] is True and "verification" not in data["diagnostics"]
+
+
+def test_upright_prior_adds_upright_hypotheses(scene, aligner_factory):
+    """With the scene's up given, every fit that is tilted also comes upright, and the chosen pose's
+    CAD up axis lies along the given up (the rendered cabinet stands upright)."""
+    from sufleca.geometry.gravity import tilt_deg
+
+    mesh, _, T, _ = scene
+    up_true = T.R @ np.array([0.0, 1.0, 0.0])
+    base = _obs(scene)
+    obs = Observation(base.image, base.depth, base.mask, base.camera, up_cam=up_true)
+    res = aligner_factory(verify={"render": {"tilt_weight": 1.0}}).align(obs, mesh)
+    ver = res.diagnostics["verification"]
+    assert res.status == "ok" and np.allclose(ver["up_cam"], up_true, atol=1e-6)
+    assert all(h["tilt_deg"] is not None for h in ver["hypotheses"])
+    assert any(h["upright"] for h in ver["hypotheses"]) or all(h["tilt_deg"] <= 1.0 for h in ver["hypotheses"])
+    assert tilt_deg(res.T_cam_from_cad, mesh.up, up_true) < 3.0

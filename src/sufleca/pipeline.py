@@ -27,7 +27,7 @@ from .errors import InputError
 from .geometry.cleaning import lift_and_clean
 from .geometry.fit_score import fit_score, pose_covariance
 from .geometry.gravity import estimate_up
-from .geometry.sampling import fps
+from .geometry.sampling import even_subsample, fps
 from .geometry.verify import (
     agreement_threshold,
     free_space_violation,
@@ -58,13 +58,6 @@ def observed_extent(X_cam: np.ndarray) -> float:
     """Largest side (m) of the 2nd-98th percentile box of the lifted points (N,3), camera frame."""
     lo, hi = np.percentile(X_cam, [2.0, 98.0], axis=0)
     return float(np.max(hi - lo))
-
-
-def _even_subsample(X: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` rows of ``X``, evenly spaced (all of them when there are fewer)."""
-    if len(X) <= n:
-        return X
-    return X[np.linspace(0, len(X) - 1, n).astype(np.int64)]
 
 
 class _Timer:
@@ -300,9 +293,9 @@ class Aligner:
         surface = inst.pool.surface_cad
         lo, hi = surface.min(axis=0), surface.max(axis=0)
         # even subsamples: the scores are fractions, the refinement a mean offset
-        surface = _even_subsample(surface, vcfg.max_surface_points)
+        surface = even_subsample(surface, vcfg.max_surface_points)
         tau = agreement_threshold(X_cam, vcfg.tau_rel, vcfg.tau_min)
-        X_ver = _even_subsample(X_cam, vcfg.max_observed_points)
+        X_ver = even_subsample(X_cam, vcfg.max_observed_points)
         step = 4 // vcfg.turns
         first: AlignmentResult | None = None
         chosen: AlignmentResult | None = None

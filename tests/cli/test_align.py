@@ -135,11 +135,13 @@ def _hardening_inputs(d):
         "device banana": ({"--device": "banana"}, "banana"),
         "model not a torch file": ({"--model": d / "not_torch.pt"}, "not_torch.pt"),
         "out is a file": ({"--out": d / "a_file"}, "a_file"),
+        "gravity not a vector": ({"--gravity": "0,1"}, "--gravity"),
     }
 
 
 @pytest.mark.parametrize("case", ["8-bit depth", "metres in uint16", "millimetres in npy", "CAD in millimetres",
-                                  "device banana", "model not a torch file", "out is a file"])
+                                  "device banana", "model not a torch file", "out is a file",
+                                  "gravity not a vector"])
 def test_hardening_bad_input_exit_2_one_line(inputs, tmp_path, case):
     over, needle = _hardening_inputs(inputs)[case]
     over.setdefault("--out", tmp_path / "o")
@@ -199,3 +201,15 @@ def test_no_unit_check_gives_a_scale_status(inputs, tmp_path):
     data = json.loads((tmp_path / "o" / "result.json").read_text())
     assert data["status"] == "scale_out_of_range"
     assert "millimetres" in data["message"]
+
+
+def test_gravity_reaches_the_verification(inputs, tmp_path):
+    """--gravity (camera frame, down) gives the upright prior the scene's up: recorded in result.json."""
+    res = run_cli("align", *base_args(inputs), "--gravity", "0,2,0", "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "o" / "result.json").read_text())
+    if data["status"] == "ok":
+        assert data["verification"]["up_cam"] == [0.0, -1.0, 0.0]
+        assert isinstance(data["confident"], bool)
+    else:
+        assert data["confident"] is False

@@ -19,19 +19,24 @@ def _problem(rng, n, noise):
     return p, q, T
 
 
+def _numerical_jacobian(p, q, T, h=1e-6):
+    """Central-difference Jacobian (3N,9) of the residuals ``q − R S p − t`` at ``T`` (left rotation
+    perturbation, additive translation and scale) and the residuals (3N,)."""
+
+    def residuals(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix() @ T.R
+        return (q - (p * (T.s + x[6:])) @ R.T - (T.t + x[3:6])).ravel()
+
+    J = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(9)], axis=1)
+    return J, residuals(np.zeros(9))
+
+
 def test_matches_numerical_jacobian():
     """Eq. 11 against Λ built from a finite-difference Jacobian of the residuals."""
     rng = np.random.default_rng(0)
     p, q, T = _problem(rng, 40, 0.01)
     T = refit_anisotropic(p, q)
-
-    def residuals(x):
-        R = Rotation.from_rotvec(x[:3]).as_matrix() @ T.R  # left perturbation
-        return (q - (p * (T.s + x[6:])) @ R.T - (T.t + x[3:6])).ravel()
-
-    h = 1e-6
-    J = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(9)], axis=1)
-    r = residuals(np.zeros(9))
+    J, r = _numerical_jacobian(p, q, T)
     sigma2 = r @ r / (3 * len(p) - 9)
     expected = np.linalg.slogdet(J.T @ J / sigma2)[1]
     assert fit_score(p, q, T) == pytest.approx(expected, abs=1e-5)
@@ -120,14 +125,7 @@ def test_covariance_is_inverse_information():
     rng = np.random.default_rng(10)
     p, q, _ = _problem(rng, 40, 0.01)
     T = refit_anisotropic(p, q)
-
-    def residuals(x):
-        R = Rotation.from_rotvec(x[:3]).as_matrix() @ T.R  # left perturbation
-        return (q - (p * (T.s + x[6:])) @ R.T - (T.t + x[3:6])).ravel()
-
-    h = 1e-6
-    J = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(9)], axis=1)
-    r = residuals(np.zeros(9))
+    J, r = _numerical_jacobian(p, q, T)
     info = J.T @ J / (r @ r / (3 * len(p) - 9))
     unc = pose_covariance(p, q, T)
     assert isinstance(unc, PoseUncertainty) and unc.covariance.shape == (9, 9)

@@ -232,3 +232,38 @@ def test_degenerate_inputs():
     _, _, _, valid = pr.fit_anisotropic_batch(np.zeros((2, 3, 3)), np.zeros((2, 3, 3)))
     assert not valid.any()  # 3 points per sample
     assert pr.fit_anisotropic_batch(np.zeros((0, 4, 3)), np.zeros((0, 4, 3)))[3].shape == (0,)
+
+
+def test_gauss_newton_plane_step_converges_and_slides_along_planes():
+    """Exact pairs on the faces of a box: point-to-plane steps (with a little point-to-point) reach
+    the true 9D pose from 8 degrees, 5 cm and 10 % off; pure point-to-plane on one plane cannot see
+    a slide along it (the step leaves that direction alone)."""
+    from sufleca.geometry.procrustes import gauss_newton_plane_step
+    from sufleca.geometry.transforms import rotation_about_axis
+
+    rng = np.random.default_rng(4)
+    faces = []
+    for axis in range(3):  # points on three faces of a box, CAD frame, with their CAD normals
+        P = rng.uniform(-0.5, 0.5, (200, 3))
+        P[:, axis] = 0.5
+        faces.append((P, np.eye(3)[axis]))
+    p = np.concatenate([f[0] for f in faces])
+    T_true = Transform9D(rotation_about_axis(np.array([0.3, 1.0, 0.2]), 0.7), np.array([0.1, 0.2, 3.0]),
+                         np.array([1.2, 0.8, 1.0]))
+    q = T_true.apply(p)
+    n_cad = np.concatenate([np.tile(f[1], (len(f[0]), 1)) for f in faces])
+    T = Transform9D(rotation_about_axis(np.array([1.0, 0.0, 0.0]), np.deg2rad(8)) @ T_true.R,
+                    T_true.t + np.array([0.05, 0.0, 0.0]), T_true.s * 1.1)
+    for _ in range(8):
+        n_cam = (n_cad / T.s) @ T.R.T  # normals of the posed (anisotropically scaled) faces
+        n_cam /= np.linalg.norm(n_cam, axis=1, keepdims=True)
+        T = gauss_newton_plane_step(p, q, n_cam, T, plane_weight=1.0, point_weight=0.05)
+    np.testing.assert_allclose(T.t, T_true.t, atol=1e-6)
+    np.testing.assert_allclose(T.s, T_true.s, rtol=1e-6)
+    np.testing.assert_allclose(T.R, T_true.R, atol=1e-6)
+    # a slide within a single plane (z = 0.5 face, moved along x): pure point-to-plane has no gradient
+    P, nrm = faces[2]
+    shifted = Transform9D(T_true.R, T_true.t + T_true.R @ np.array([0.05, 0.0, 0.0]), T_true.s)
+    n_cam = np.tile(T_true.R @ nrm, (len(P), 1))
+    out = gauss_newton_plane_step(P, T_true.apply(P), n_cam, shifted, plane_weight=1.0, point_weight=0.0)
+    assert np.linalg.norm(out.t - shifted.t) < 1e-4  # the 5 cm slide stays (nothing pulls it back)

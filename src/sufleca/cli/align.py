@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="multiply the CAD's coordinates by this to get metres (0.001 for a CAD in millimetres)")
     p.add_argument("--no-unit-check", action="store_true",
                    help="accept a masked median depth outside 0.1-20 m and a CAD extent outside 0.01-20 units")
+    p.add_argument("--gravity", default=None, metavar="GX,GY,GZ",
+                   help="direction of gravity in the camera frame (x right, y down, z forward), e.g. 0,1,0 for a "
+                        "level camera: used by the upright prior of render-and-compare verification")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
     p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
     p.add_argument("--pool-cache", default=None, help="render pool cache folder (default: user cache)")
@@ -80,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.cad_scale) and args.cad_scale > 0):
         raise InputError(f"--cad-scale: must be a positive number, got {args.cad_scale}")
     config = load_config_file(args.config)
+    up_cam = None if args.gravity is None else -parse_vector(args.gravity, "--gravity")
 
     from ..models.registry import load_featurizer
     from ..pipeline import Aligner
@@ -109,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_unit_check:
         check_cad_units(mesh, str(cad_path))
     aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
-    result = aligner.align(Observation(image, depth, mask, camera), mesh)
+    result = aligner.align(Observation(image, depth, mask, camera, up_cam=up_cam), mesh)
     payload = result.to_dict()
     payload.update({"cad": str(cad_path), "cad_scale": args.cad_scale, "image": str(args.image)})
     if retrieved is not None:
@@ -124,6 +128,17 @@ def run(args: argparse.Namespace) -> int:
     note = "" if any(p.name == "scene.glb" for p in written) else " (no scene.glb: nothing to show)"
     print("wrote " + ", ".join(str(p) for p in written) + note)
     return 0
+
+
+def parse_vector(text: str, flag: str) -> np.ndarray:
+    """'x,y,z' -> a non-zero (3,) float vector, or InputError naming ``flag``."""
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise InputError(f"{flag}: expected three numbers 'x,y,z', got {text!r}") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise InputError(f"{flag}: expected a non-zero vector 'x,y,z', got {text!r}")
+    return v
 
 
 def summary_line(result) -> str:

@@ -41,3 +41,10 @@ def fps(points: np.ndarray, k: int, seed: int = 0, start_idx: int | None = None)
         unused = np.setdiff1d(np.arange(n, dtype=np.int64), kept, assume_unique=True)
         idx = np.concatenate([kept, unused[: k - len(kept)]])
     return idx
+
+
+def even_subsample(X: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` rows of ``X``, evenly spaced in its order (all of them when there are fewer)."""
+    if len(X) <= n:
+        return X
+    return X[np.linspace(0, len(X) - 1, n).astype(np.int64)]

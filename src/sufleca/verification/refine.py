@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..geometry.camera import project
 from ..geometry.procrustes import gauss_newton_plane_step
+from ..geometry.sampling import even_subsample
 from ..render.mesh import Mesh
 from ..render.renderer import Renderer, RenderOutput
 from ..types import Transform9D
@@ -106,9 +107,7 @@ def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, sta
         P = out.points_cad[seen].astype(np.float64)
         N = out.normals_cam[seen].astype(np.float64)
         P_free, Q_free = _free_space_targets(out, view, tau)
-        keep = np.flatnonzero(np.isfinite(P).all(axis=1))
-        keep = keep[np.linspace(0, len(keep) - 1, min(len(keep), MAX_MODEL_POINTS)).astype(np.int64)] \
-            if len(keep) else keep
+        keep = even_subsample(np.flatnonzero(np.isfinite(P).all(axis=1)), MAX_MODEL_POINTS)
         P, N, P_free, Q_free = P[keep], N[keep], P_free[keep], Q_free[keep]
         if len(P) < MIN_PAIRS:
             break

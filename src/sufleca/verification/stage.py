@@ -11,6 +11,7 @@ import numpy as np
 
 from ..config import RenderCompareConfig
 from ..geometry.gravity import tilt_deg, upright_pose
+from ..geometry.sampling import even_subsample
 from ..geometry.verify import agreement_threshold, turned_pose
 from ..render.mesh import Mesh
 from ..render.renderer import RenderOutput
@@ -76,10 +77,6 @@ def _weights(cfg: RenderCompareConfig) -> tuple[float, float, float]:
     return cfg.depth_weight, cfg.silhouette_weight, cfg.free_space_weight
 
 
-def _even(X: np.ndarray, n: int) -> np.ndarray:
-    return X if len(X) <= n else X[np.linspace(0, len(X) - 1, n).astype(np.int64)]
-
-
 def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: CropView, X_obs_cam: np.ndarray,
                   cfg: RenderCompareConfig, scale_bounds: tuple[float, float, float],
                   up_cam: np.ndarray | None = None) -> VerificationOutcome | None:
@@ -98,7 +95,7 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
         return None
     X = np.asarray(X_obs_cam, dtype=np.float64)
     tau = agreement_threshold(X, cfg.tau_rel, cfg.tau_min)
-    X_ref = _even(X, cfg.max_observed_points)
+    X_ref = even_subsample(X, cfg.max_observed_points)
     weights = _weights(cfg)
     lo, hi = mesh.bounds
     step = 4 // cfg.turns
