@@ -76,6 +76,11 @@ SWEEP_VARIANTS = [
     _render("r_t1_s64_top3", "no turns, 64 px, refine 3", turns=1, size=64, refine_top=3),
     _render("r_t2_s64_aniso", "half turns, 64 px, anisotropy 0.5", turns=2, size=64, anisotropy_weight=0.5),
     _render("r_t4_s64_aniso1", "quarter turns, 64 px, anisotropy 1.0", turns=4, size=64, anisotropy_weight=1.0),
+    _render("r_t4_s64_m05", "quarter turns, 64 px, turn margin 0.05", turns=4, size=64, turn_margin=0.05),
+    _render("r_t4_s64_m15", "quarter turns, 64 px, turn margin 0.15", turns=4, size=64, turn_margin=0.15),
+    _render("r_t2_s64_m10", "half turns, 64 px, turn margin 0.1", turns=2, size=64, turn_margin=0.1),
+    _render("r_t4_s64_m10_a05", "quarter turns, 64 px, turn margin 0.1, anisotropy 0.5", turns=4, size=64,
+            turn_margin=0.1, anisotropy_weight=0.5),
 ]
 
 
@@ -109,8 +114,10 @@ def main() -> None:
     for split, path in splits.items():
         ds = FrameDataset(ROOT / path if not Path(path).is_absolute() else path)
         commands[split] = ds.make_command()
+        # the benchmark's per-split summaries go to bench/results/synthetic_verify_<split>.json too
         summary = run_benchmark(ds, work / split, variants, limit=args.limit, aligner_factory=factory,
-                                plot=False, result_name=split)
+                                plot=not args.sweep, result_name=f"verify_{split}",
+                                results_dir=None if args.sweep or args.out else ROOT / "bench" / "results")
         for v in variants:
             s = summary["variants"][v.name]
             rows[v.name][f"{split}_inst"] = s["inst_acc"]

@@ -266,6 +266,7 @@ class RenderCompareConfig(ConfigBase):
     size). Each is rendered (z-buffered) in the observation's camera over the instance's square crop
     grown by ``crop_margin`` per side, at ``size`` x ``size`` pixels, and scored
     ``depth_weight * A + silhouette_weight * S - free_space_weight * V - anisotropy_weight * log(max s / min s)``
+    (less ``turn_margin`` for a turned hypothesis: the correspondence fit's own orientation is preferred)
     (``verification.scoring``: depth agreement within ``tau = max(tau_min, tau_rel * spread)`` of the
     observed points, silhouette agreement where only free-space pixels outside the mask count
     against the pose, free-space share). The ``refine_top`` best are refined
@@ -280,7 +281,7 @@ class RenderCompareConfig(ConfigBase):
     hypothesis's total loses ``tilt_weight * tilt / 90 degrees``. Off for objects that may lie on
     their side."""
 
-    size: int = 96
+    size: int = 64
     crop_margin: float = 0.25
     turns: int = 4
     tau_rel: float = 0.1
@@ -288,13 +289,14 @@ class RenderCompareConfig(ConfigBase):
     depth_weight: float = 1.0
     silhouette_weight: float = 1.0
     free_space_weight: float = 1.0
-    anisotropy_weight: float = 0.0
+    anisotropy_weight: float = 0.5
+    turn_margin: float = 0.1
     refine_top: int = 2
     refine_rounds: int = 6
     icp_steps: int = 2
     max_observed_points: int = 1500
-    confident_depth: float = 0.5
-    confident_free_space: float = 0.2
+    confident_depth: float = 0.175
+    confident_free_space: float = 0.1
     upright: bool = False
     tilt_weight: float = 0.0
 
@@ -305,7 +307,7 @@ class RenderCompareConfig(ConfigBase):
         _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
         _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
         _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
-        for f in ("depth_weight", "silhouette_weight", "free_space_weight", "anisotropy_weight"):
+        for f in ("depth_weight", "silhouette_weight", "free_space_weight", "anisotropy_weight", "turn_margin"):
             _check(getattr(self, f) >= 0, n, f, getattr(self, f), "must be >= 0")
         _check(self.refine_top >= 0, n, "refine_top", self.refine_top, "must be >= 0")
         _check(self.refine_rounds >= 0, n, "refine_rounds", self.refine_rounds, "must be >= 0")

@@ -114,6 +114,7 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
             Tk = turned_pose(T, k, lo, hi, mesh.up)
             sc, out = score_pose(mesh, Tk, view, tau, weights)
             pen, tilt = penalty(Tk)
+            pen += cfg.turn_margin if k else 0.0  # the fit's own orientation is preferred
             hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
     n_renders = len(hyps)
     order = sorted(range(len(hyps)), key=lambda i: (-hyps[i].total, i))  # stable: earlier wins ties
@@ -133,7 +134,7 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
             ref = refine_pose(mesh, h.T_cam_from_cad, h.score, h.render, view, X_ref, tau, weights,
                               cfg.refine_rounds, cfg.icp_steps, scale_bounds)
             n_renders += ref.renders
-            total = ref.score.score - penalty(ref.T_cam_from_cad)[0]
+            total = ref.score.score - penalty(ref.T_cam_from_cad)[0] - (cfg.turn_margin if h.turn_deg else 0.0)
             if total > best_total + 1e-9:
                 best_i, best_T, best_score, best_total, best_steps = i, ref.T_cam_from_cad, ref.score, total, ref.steps
     confident = (not best_score.failed and best_score.depth_agreement >= cfg.confident_depth
