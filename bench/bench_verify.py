@@ -51,14 +51,19 @@ BENCH_SPLITS = {"mono": "../datasets/test", "clean": "../datasets/test_clean", "
 SWEEP_SPLITS = {"val": "../datasets/val", "real_assets": "../datasets/real_assets"}
 
 
+# The sweep's base: the first settings of render-and-compare (before the sweep chose the defaults)
+FIRST = {"size": 96, "turns": 4, "turn_margin": 0.0, "anisotropy_weight": 0.0}
+
+
 def _render(name: str, description: str, **render: Any) -> Variant:
-    return Variant(name, {"verify": {"render": render}} if render else {}, description=description)
+    """A sweep variant: the first settings with ``render`` changed."""
+    return Variant(name, {"verify": {"render": {**FIRST, **render}}}, description=description)
 
 
 BENCH_VARIANTS = [VARIANTS["paper"], VARIANTS["points"], Variant("render", {}, description=VARIANTS["full"].description)]
 SWEEP_VARIANTS = [
     VARIANTS["paper"], VARIANTS["points"],
-    _render("render", "render-and-compare defaults"),
+    _render("render_first", "first settings: 96 px, quarter turns, no turn margin, no anisotropy penalty"),
     _render("render_norefine", "no refinement", refine_top=0),
     _render("render_refine1", "refine the best hypothesis only", refine_top=1),
     _render("render_turns2", "half turns only", turns=2),
@@ -70,7 +75,7 @@ SWEEP_VARIANTS = [
     _render("render_nosil", "no silhouette term", silhouette_weight=0.0),
     _render("render_upright", "upright prior (up estimated from the depth), no tilt penalty", upright=True),
     _render("render_upright_tilt", "upright prior and tilt penalty 0.5", upright=True, tilt_weight=0.5),
-    Variant("render_views6", {"verify": {"n_views": 6}}, description="all six views fitted"),
+    Variant("render_views6", {"verify": {"n_views": 6, "render": FIRST}}, description="all six views fitted"),
     _render("r_t1_s64", "no turns, 64 px", turns=1, size=64),
     _render("r_t1_s64_nofree", "no turns, 64 px, no free-space term", turns=1, size=64, free_space_weight=0.0),
     _render("r_t1_s64_top3", "no turns, 64 px, refine 3", turns=1, size=64, refine_top=3),
@@ -79,8 +84,8 @@ SWEEP_VARIANTS = [
     _render("r_t4_s64_m05", "quarter turns, 64 px, turn margin 0.05", turns=4, size=64, turn_margin=0.05),
     _render("r_t4_s64_m15", "quarter turns, 64 px, turn margin 0.15", turns=4, size=64, turn_margin=0.15),
     _render("r_t2_s64_m10", "half turns, 64 px, turn margin 0.1", turns=2, size=64, turn_margin=0.1),
-    _render("r_t4_s64_m10_a05", "quarter turns, 64 px, turn margin 0.1, anisotropy 0.5", turns=4, size=64,
-            turn_margin=0.1, anisotropy_weight=0.5),
+    _render("r_t4_s64_m10_a05", "quarter turns, 64 px, turn margin 0.1, anisotropy 0.5 (the defaults)", turns=4,
+            size=64, turn_margin=0.1, anisotropy_weight=0.5),
 ]
 
 

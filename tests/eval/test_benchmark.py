@@ -10,6 +10,7 @@ from sufleca.errors import InputError, StaleCacheError
 from sufleca.eval.benchmark import (
     LADDERS,
     VARIANTS,
+    Variant,
     export_predictions,
     gt_index,
     read_export,
@@ -244,7 +245,7 @@ def test_run_benchmark_writes_results(ds, tmp_path):
 
 def test_variants():
     assert list(VARIANTS) == ["nn", "mutual_nn", "mutual_knn", "paper", "nn_verify", "mutual_nn_verify",
-                              "mutual_knn_verify", "full", "untrained", "turns"]
+                              "mutual_knn_verify", "full", "points", "untrained", "turns"]
     # the two ladders differ in verification only: no step of the paper's ladder verifies, every step
     # of the other does, and step k of both has the same matcher and filter
     for paper_step, verified_step in zip(*LADDERS.values()):
@@ -252,7 +253,9 @@ def test_variants():
         assert not a.verify.active and b.verify.active
         assert a.matcher == b.matcher and a.filter == b.filter
     full = VARIANTS["full"].aligner_config().verify
-    assert full.active and (full.n_views, full.turns, full.free_space_weight, full.refine_iters) == (3, 1, 0.0, 0)
+    assert full.active and full.mode == "render" and full.n_views == 3
+    points = VARIANTS["points"].aligner_config().verify
+    assert points.mode == "points" and (points.n_views, points.turns, points.free_space_weight) == (3, 1, 0.0)
     assert not VARIANTS["paper"].aligner_config().verify.active
     turns = VARIANTS["turns"].aligner_config().verify
     assert (turns.n_views, turns.turns, turns.refine_iters) == (3, 2, 10) and turns.free_space_weight > 0
@@ -262,6 +265,10 @@ def test_variants():
     assert [v.name for v in resolve_variants(None)] == list(VARIANTS)
     with pytest.raises(InputError, match="'best' unknown"):
         resolve_variants(["full", "best"])
+    # ad-hoc variants for a settings sweep pass through, a repeated name counts once
+    adhoc = Variant("r64", {"verify": {"render": {"size": 64}}})
+    assert [v.name for v in resolve_variants(["paper", adhoc, "paper"])] == ["paper", "r64"]
+    assert resolve_variants([adhoc])[0].aligner_config().verify.render.size == 64
 
 
 
@@ -310,3 +317,16 @@ def test_real_aligner_through_the_factory(ds, tmp_path):
     assert full["weights_hash"] and full["weights_hash"] == mk["weights_hash"] and summary["model"] == "default"
     recs = read_export(tmp_path / "out" / "exports" / "full.jsonl")
     assert {r["config_hash"] for r in recs} == {full["config_hash"]}
+
+
+def test_confidence_summary_counts_flagged_fits():
+    from sufleca.eval.benchmark import confidence_summary
+
+    correct = [True, True, True, False, False, False, True]
+    confident = [True, True, False, False, False, True, None]  # the last was not verified by rendering
+    c = confidence_summary(correct, confident)
+    assert c["n"] == 6 and c["n_flagged"] == 3
+    assert c["precision_wrong_when_flagged"] == pytest.approx(2 / 3)
+    assert c["share_correct_flagged"] == pytest.approx(1 / 3)
+    assert c["share_wrong_flagged"] == pytest.approx(2 / 3)
+    assert confidence_summary([True], [None]) is None

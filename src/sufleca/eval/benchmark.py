@@ -375,7 +375,9 @@ def score_variant(gt: Sequence[GTRecord], records: Sequence[Mapping[str, Any]],
             cat_c.append(a)
             inst_c.append(b)
         curves[name] = {"thresholds": [float(t) for t in thresholds], "cat_acc": cat_c, "inst_acc": inst_c}
-    flags = [r.get("diagnostics", {}).get("confident") for r in recs]
+    # result.json keeps the verdict at the top level (older exports: in the diagnostics)
+    flags = [r.get("confident", r.get("diagnostics", {}).get("confident")) if r.get("status") == "ok" else None
+             for r in recs]
     instances = [{"key": g.key, "category": g.category, "status": r.get("status"), "correct": bool(k),
                   "confident": f, **err.row(i)} for i, (g, r, k, f) in enumerate(zip(gt, recs, correct, flags))]
     return {
