@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
+from pathlib import Path
 
 DEFAULT_ASSETS = "../shared/data/polyhaven-furniture"
 
@@ -33,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     m.add_argument("--assets", default=DEFAULT_ASSETS,
                    help=f"folder of the Poly Haven meshes for --split real-assets (default {DEFAULT_ASSETS})")
+    m.add_argument("--layout", choices=("sufleca", "scannet25k"), default="sufleca",
+                   help="folder layout: sufleca (our frame format, for bench/train) or scannet25k (the layout "
+                        "of the authors' evaluation, for `sufleca predict`; docs/datasets.md)")
     m.add_argument("--no-progress", action="store_true", help="no progress bar")
     m.set_defaults(func=run_make)
     i = dsub.add_parser("info", help="print a dataset's header counts")
@@ -51,11 +56,29 @@ def run_make(args: argparse.Namespace) -> int:
             raise InputError(f"--views-per-scene must be >= 1, got {args.views_per_scene}")
         cfg = cfg.replace(n_views=args.views_per_scene)
     t0 = time.perf_counter()
-    info = make_dataset(args.out, args.split, args.n, seed=args.seed, degrade=args.degrade,
+    target = Path(args.out)
+    if args.layout == "scannet25k":
+        if target.exists() and any(target.iterdir()):
+            raise InputError(f"--out: {target} exists and is not empty")
+        frames_dir = target.with_name(target.name + ".frames-tmp")
+        if frames_dir.exists():
+            shutil.rmtree(frames_dir)
+        args_out = str(frames_dir)
+    else:
+        args_out = args.out
+    info = make_dataset(args_out, args.split, args.n, seed=args.seed, degrade=args.degrade,
                         inexact_cad=args.inexact_cad, workers=args.workers, scene_config=cfg,
                         counterpart_probability=args.counterparts,
                         assets_dir=args.assets if args.split == "real-assets" else None,
                         progress=not args.no_progress)
+    if args.layout == "scannet25k":
+        from ..data.dataset import FrameDataset
+        from ..data.scannet25k import export_scannet25k
+
+        counts = export_scannet25k(FrameDataset(frames_dir), target, progress=not args.no_progress)
+        shutil.rmtree(frames_dir)
+        print(f"scannet25k layout: {counts['frames']} frames, {counts['scenes']} scenes, "
+              f"{counts['detections']} detections, {counts['cads']} CADs")
     dt = time.perf_counter() - t0
     c = info["counts"]
     print(f"wrote {c['frames']} frames ({c['scenes']} scenes, {c['objects']} annotated objects, "

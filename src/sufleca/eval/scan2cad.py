@@ -18,7 +18,8 @@ isotropic). ShapeNet synset ids map to the nine Scan2CAD classes; other ids keep
 ``scanId`` (or ``id_scan``), ``objectCategory`` (a ShapeNet synset id, leading zeros optional, or a
 class name), ``alignedModelId``, ``tx, ty, tz, qw, qx, qy, qz, sx, sy, sz``; optional
 ``detectionScore`` (or ``object_score``, ROCA's name, or ``score``), ``fitScore`` (or ``fit_score``;
-empty = undefined) and ``sym`` (the predicted CAD's symmetry tag, default ``__SYM_NONE``).
+empty = undefined), ``sym`` (the predicted CAD's symmetry tag, default ``__SYM_NONE``) and ``status``
+(``sufleca predict``'s: rows whose status is not ``ok`` carry no pose and are skipped).
 
 **Per-frame predictions** (JSON lines, one object per line, for the scene-level protocol)::
 
@@ -278,6 +279,8 @@ def read_predictions_csv(path: str | Path) -> list[Prediction]:
                 raise InputError(f"{where}: {cols['scanId']} is empty")
             if not cat:
                 raise InputError(f"{where}: {cols['objectCategory']} is empty")
+            if (row.get("status") or "ok").strip() != "ok":
+                continue  # a detection `sufleca predict` could not align: no pose to score
             vals = np.array([_csv_float(row, c, where) for c in POSE_COLUMNS])
             t, q, s = vals[0:3], vals[3:7], vals[7:10]
             R = _rotation(q, f"{where}: (qw, qx, qy, qz)")

@@ -1,0 +1,50 @@
+"""``sufleca predict``: align every detection of a ScanNet25k-layout dataset into a predictions CSV."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="align every detection of a ScanNet25k-layout dataset (resumable)",
+                       description="Align every detection of every frame of a dataset in the ScanNet25k layout "
+                                   "(docs/datasets.md) and write one CSV row per detection in world coordinates. "
+                                   "A rerun skips the frames already done (OUT.parts/); the CSV is written when "
+                                   "every frame is done.")
+    p.add_argument("--data", required=True, help="dataset root (Images/, Dataset/, full_annotations.json)")
+    p.add_argument("--out", required=True, help="predictions CSV to write")
+    p.add_argument("--depth", choices=("true", "finetuned"), default="finetuned",
+                   help="depth folder: true_depth or finetuned_depth (default finetuned, as the authors)")
+    p.add_argument("--cads", default=None, help="ShapeNet-layout CAD folder (default DATA/cads)")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--scenes", nargs="+", default=None, help="only these scenes")
+    p.add_argument("--limit", type=int, default=None, help="only the next N frames still to do (a partial run)")
+    p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
+    p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
+    p.add_argument("--pool-cache", default=None, help="render pool folder (default OUT.pools)")
+    p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..io import read_mapping_file
+    from ..models.registry import resolve_device
+    from ..predict import predict
+
+    resolve_device(args.device)
+    config = read_mapping_file(args.config, "--config") if args.config else None
+    if config:
+        from ..config import AlignerConfig
+
+        AlignerConfig.from_dict(config)  # unknown keys refused here, in one line, before any work
+    info = predict(args.data, args.out, depth=args.depth, workers=args.workers, scenes=args.scenes,
+                   limit=args.limit, model=args.model, device=args.device, pool_cache=args.pool_cache,
+                   config=config, cad_root=args.cads, progress=not args.no_progress)
+    if info["finished"]:
+        print(f"wrote {info['rows']} rows for {info['frames']} frames to {info['csv']} "
+              f"({info['done_before']} frames done before, {info['done_now']} now)")
+    else:
+        print(f"{info['done_before'] + info['done_now']} of {info['frames']} frames done; rerun to finish "
+              f"(parts in {args.out}.parts)")
+    return 0

@@ -1,0 +1,175 @@
+"""Align every detection of every frame of a ScanNet25k-layout dataset into one predictions CSV.
+
+One task per frame: read the frame, align each detection's CAD to its mask, convert the poses to the
+world (scan) frame, and write the frame's rows to ``OUT.parts/<scene>__<frame>.csv`` through a
+temporary file renamed into place. A rerun skips every frame whose part file exists, so a killed
+run loses at most the frames in flight; at the end the parts are merged, sorted by (scene, frame,
+instance), into ``OUT`` (again through a temporary file). Each worker process loads the model once
+and keeps its render pools, which live in one cache folder shared by the run. The rows do not
+depend on how many workers ran them.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError
+
+COLUMNS = ("id_scan", "frame", "instance", "objectCategory", "alignedModelId", "tx", "ty", "tz", "qw", "qx", "qy",
+           "qz", "sx", "sy", "sz", "object_score", "fit_score", "status")
+
+_worker: dict[str, Any] = {}
+
+
+def part_name(scene: str, frame: str) -> str:
+    return f"{scene}__{frame}.csv"
+
+
+def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[str, Any] | None,
+                 one_thread: bool = True) -> None:
+    """Load the model and make the worker's ``Aligner`` (once per process)."""
+    from .config import AlignerConfig
+    from .pipeline import Aligner
+
+    if one_thread:  # a worker among several: one torch thread each, or they fight over the cores
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        import torch
+
+        torch.set_num_threads(1)
+    cfg = AlignerConfig.from_dict(config or {})
+    _worker["aligner"] = Aligner(cfg, model=model, pool_cache=pool_cache, device=device)
+
+
+def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
+    """The CSV rows of one frame (``ScanNet25k``, its ``FrameRef``, an ``Aligner``): one per detection.
+
+    A detection whose mask is empty or whose CAD file is missing gets a row with status
+    ``no_mask`` / ``cad_missing`` (and empty pose columns); an alignment that fails gets its status.
+    """
+    from .geometry.transforms import compose, quat_from_matrix
+    from .render.mesh import load_mesh
+
+    frame = data.load(ref)
+    rows = []
+    masks, cads, dets, fixed = [], [], [], {}
+    for det in ref.detections:
+        mask = frame.labels == det.index
+        path = data.cad_path(det)
+        if not mask.any():
+            fixed[det.index] = "no_mask"
+        elif not path.is_file():
+            fixed[det.index] = "cad_missing"
+        else:
+            masks.append(mask)
+            cads.append(load_mesh(path))
+            dets.append(det)
+    results = dict(zip([d.index for d in dets], aligner.align_many(
+        frame.image, frame.depth, frame.camera, masks, cads, [d.object_score for d in dets]))) if dets else {}
+    for det in ref.detections:
+        head = [ref.scene, ref.frame, str(det.index), det.catid, det.model_id]
+        res = results.get(det.index)
+        if res is None or not res.ok:
+            status = fixed.get(det.index) or res.status
+            rows.append(head + [""] * 10 + [repr(det.object_score), "", status])
+            continue
+        T = compose(frame.T_world_from_cam, res.T_cam_from_cad)
+        fit = "" if res.fit_score is None or not math.isfinite(res.fit_score) else repr(float(res.fit_score))
+        rows.append(head + [repr(float(x)) for x in (*T.t, *quat_from_matrix(T.R), *T.s)]
+                    + [repr(det.object_score), fit, res.status])
+    return rows
+
+
+def _write_atomic(path: Path, rows: Sequence[Sequence[str]], header: bool) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    if header:
+        w.writerow(COLUMNS)
+    w.writerows(rows)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _run_frame(root: str, depth: str, cad_root: str | None, index: int, parts: str) -> str:
+    from .data.scannet25k import ScanNet25k
+
+    data = _worker.get("data")
+    if data is None or _worker.get("data_key") != (root, depth, cad_root):
+        data = _worker["data"] = ScanNet25k(root, depth, cad_root)
+        _worker["data_key"] = (root, depth, cad_root)
+    ref = data.frames[index]
+    rows = frame_rows(data, ref, _worker["aligner"])
+    _write_atomic(Path(parts) / part_name(ref.scene, ref.frame), rows, header=False)
+    return part_name(ref.scene, ref.frame)
+
+
+def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers: int = 1,
+            scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
+            device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
+            cad_root: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
+
+    scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
+    without merging: a partial run, finished by a later call). Returns counts: frames done before,
+    done now, rows written. See the module docstring for resume and atomicity.
+    """
+    from tqdm import tqdm
+
+    from .data.scannet25k import ScanNet25k
+
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    data = ScanNet25k(root, depth, cad_root)
+    refs = [(i, r) for i, r in enumerate(data.frames) if not scenes or r.scene in scenes]
+    if scenes:
+        unknown = sorted(set(scenes) - {r.scene for _, r in refs})
+        if unknown:
+            raise InputError(f"--scenes: {', '.join(unknown)} not in {root}")
+    out = Path(out)
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out: {out} is a folder; give the CSV file to write")
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    done = {p.name for p in parts.glob("*.csv")}
+    todo = [i for i, r in refs if part_name(r.scene, r.frame) not in done]
+    n_before = len(refs) - len(todo)
+    if limit is not None:
+        todo = todo[: max(0, int(limit))]
+    cache = str(pool_cache if pool_cache is not None else out.with_name(out.name + ".pools"))
+    args = (str(root), depth, None if cad_root is None else str(cad_root))
+    bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
+    try:
+        if workers == 1:
+            _init_worker(model, device, cache, config, one_thread=False)
+            for i in todo:
+                _run_frame(*args, i, str(parts))
+                bar.update(1)
+        elif todo:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                     initargs=(model, device, cache, config)) as ex:
+                for _ in ex.map(_run_frame, *zip(*[(*args, i, str(parts)) for i in todo])):
+                    bar.update(1)
+    finally:
+        bar.close()
+    finished = all((parts / part_name(r.scene, r.frame)).exists() for _, r in refs)
+    n_rows = 0
+    if finished:
+        rows: list[list[str]] = []
+        for _, r in refs:
+            with open(parts / part_name(r.scene, r.frame), newline="") as fh:
+                rows += list(csv.reader(fh))
+        rows.sort(key=lambda row: (row[0], row[1], int(row[2])))
+        _write_atomic(out, rows, header=True)
+        n_rows = len(rows)
+    return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "finished": finished,
+            "rows": n_rows, "csv": str(out) if finished else None}
+

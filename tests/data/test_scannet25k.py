@@ -1,0 +1,167 @@
+"""The ScanNet25k layout: our synthetic frames written in it and read back, and `sufleca predict` on it."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sufleca.data.dataset import FrameDataset
+from sufleca.data.scannet25k import ScanNet25k, export_scannet25k, scene_name
+from sufleca.data.synthetic import SceneConfig, make_dataset
+from sufleca.errors import InputError
+from sufleca.eval.scan2cad import read_annotations
+from sufleca.geometry.transforms import compose
+from sufleca.predict import COLUMNS, frame_rows, predict
+from sufleca.types import AlignmentResult
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    """2 scenes x 2 frames of the test split, in our format and exported to the ScanNet25k layout."""
+    d = tmp_path_factory.mktemp("s25")
+    make_dataset(d / "frames", "test", 4, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),
+                 progress=False)
+    frames = FrameDataset(d / "frames")
+    export_scannet25k(frames, d / "s25", progress=False)
+    return frames, d / "s25"
+
+
+def test_export_reads_back(export):
+    frames, root = export
+    data = ScanNet25k(root, depth="true")
+    assert len(data.frames) == len(frames) == 4 and len({r.scene for r in data.frames}) == 2
+    gt = {(g.scene_id, g.cad_id): g for g in read_annotations(root / "full_annotations.json")}
+    by_scene = {}
+    for f in frames:
+        by_scene.setdefault(scene_name(f.scene_id), []).append(f)
+    for ref in data.frames:
+        f = by_scene[ref.scene][int(ref.frame) // 100]
+        loaded = data.load(ref)
+        np.testing.assert_allclose(loaded.T_world_from_cam.matrix(), f.T_world_from_cam.matrix(), atol=1e-8)
+        assert (loaded.camera.fx, loaded.camera.cy) == pytest.approx((f.camera.fx, f.camera.cy))
+        np.testing.assert_allclose(loaded.depth, np.round(f.depth_gt * 1000) / 1000, atol=1e-6)  # millimetres
+        assert np.abs(loaded.image.astype(int) - f.rgb).mean() < 4  # JPEG
+        assert len(ref.detections) == len(f.objects)
+        for det, o in zip(ref.detections, f.objects):
+            np.testing.assert_array_equal(loaded.labels == det.index, f.masks == o.instance_id)
+            assert det.category == o.category and data.cad_path(det).is_file()
+            # the annotation's world pose is the frame's camera pose times the object's camera pose
+            g = gt[(ref.scene, det.model_id)]
+            T = compose(f.T_world_from_cam, o.T_cam_from_cad)
+            np.testing.assert_allclose(g.T_world_from_cad.matrix(), T.matrix(), atol=1e-6)
+    assert ScanNet25k(root).depth_folder == "finetuned_depth"
+
+
+class _OracleAligner:
+    """Returns the true camera-frame pose of each mask (from the source frames)."""
+
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def align_many(self, image, depth, camera, masks, cads, scores):
+        out = []
+        for m in masks:
+            for f in self.frames:
+                for o in f.objects:
+                    if f.masks.shape == m.shape and np.array_equal(f.masks == o.instance_id, m):
+                        out.append(AlignmentResult("ok", o.T_cam_from_cad, fit_score=1.0))
+        assert len(out) == len(masks)
+        return out
+
+
+class _FailingAligner:
+    def align_many(self, image, depth, camera, masks, cads, scores):
+        return [AlignmentResult("ransac_failed", message="forced") for _ in masks]
+
+
+def test_prediction_rows_are_world_poses(export):
+    frames, root = export
+    data = ScanNet25k(root)
+    gt = {(g.scene_id, g.cad_id): g for g in read_annotations(root / "full_annotations.json")}
+    rows = [r for ref in data.frames for r in frame_rows(data, ref, _OracleAligner(frames))]
+    assert len(rows) == sum(len(f.objects) for f in frames)
+    for r in rows:
+        row = dict(zip(COLUMNS, r))
+        g = gt[(row["id_scan"], row["alignedModelId"])].T_world_from_cad
+        assert row["status"] == "ok"
+        np.testing.assert_allclose([float(row[k]) for k in ("tx", "ty", "tz")], g.t, atol=1e-6)
+        np.testing.assert_allclose([float(row[k]) for k in ("sx", "sy", "sz")], g.s, atol=1e-6)
+        q = np.array([float(row[k]) for k in ("qw", "qx", "qy", "qz")])
+        from sufleca.geometry.transforms import matrix_from_quat
+
+        np.testing.assert_allclose(matrix_from_quat(q), g.R, atol=1e-6)
+
+
+def _csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_predict_resumes_and_workers_agree(export, tmp_path):
+    _, root = export
+    pools = tmp_path / "pools"
+    full = predict(root, tmp_path / "a.csv", model="random", pool_cache=pools, progress=False)
+    assert full["finished"] and full["rows"] == sum(len(r.detections) for r in ScanNet25k(root).frames)
+    # stopped after 1 frame, then rerun: the same CSV
+    part = predict(root, tmp_path / "b.csv", model="random", pool_cache=pools, limit=1, progress=False)
+    assert not part["finished"] and not (tmp_path / "b.csv").exists()
+    rest = predict(root, tmp_path / "b.csv", model="random", pool_cache=pools, progress=False)
+    assert rest["done_before"] == 1 and rest["done_now"] == 3
+    assert _csv(tmp_path / "a.csv") == _csv(tmp_path / "b.csv")
+    two = predict(root, tmp_path / "c.csv", model="random", pool_cache=pools, workers=2, progress=False)
+    assert two["finished"] and _csv(tmp_path / "c.csv") == _csv(tmp_path / "a.csv")
+    header = _csv(tmp_path / "a.csv")[0]
+    assert tuple(header) == COLUMNS
+
+
+def test_bad_inputs_are_named_or_become_statuses(export, tmp_path):
+    _, src = export
+    root = tmp_path / "s25"
+    shutil.copytree(src, root)
+    data = ScanNet25k(root)
+    ref = data.frames[0]
+    per_frame = json.loads((root / "Dataset" / "roca_per_frame.json").read_text())
+    key = f"{ref.scene}/color/{ref.frame}.jpg"
+    # a detection whose mask id is absent and one whose CAD is unknown: statuses, the run goes on
+    per_frame[key].append({"scene_cad_id": ["03001627", "no-such-chair"], "score": 0.5})
+    per_frame[key].append({"scene_cad_id": ["03001627", "no-such-chair-2"], "score": 0.5})
+    (root / "Dataset" / "roca_per_frame.json").write_text(json.dumps(per_frame))
+    data = ScanNet25k(root)
+    rows = frame_rows(data, data.frames[0], _FailingAligner())
+    assert [r[-1] for r in rows] == ["ransac_failed"] * (len(rows) - 2) + ["no_mask", "no_mask"]
+    assert all(r[5:15] == [""] * 10 for r in rows)  # no pose for a detection that was not aligned
+    labels = np.asarray(Image.open(root / "Images" / ref.scene / "roca_sam_masks" / f"{ref.frame}.png")).copy()
+    labels[:5, :5] = len(per_frame[key])  # the last detection now has a mask: its CAD is missing
+    Image.fromarray(labels).save(root / "Images" / ref.scene / "roca_sam_masks" / f"{ref.frame}.png")
+    rows = frame_rows(data, data.frames[0], _FailingAligner())
+    assert rows[-1][-1] == "cad_missing"
+    # a malformed pose and a missing depth file: one line naming the file
+    (root / "Images" / ref.scene / "pose" / f"{ref.frame}.txt").write_text("1 2 x\n")
+    with pytest.raises(InputError, match=r"pose: .*\.txt"):
+        data.load(ref)
+    other = data.frames[1]
+    (root / "Images" / other.scene / "finetuned_depth" / f"{other.frame}.png").unlink()
+    with pytest.raises(InputError, match=r"finetuned_depth/.*\.png: file not found"):
+        data.load(other)
+    with pytest.raises(InputError, match="--depth"):
+        ScanNet25k(root, depth="sensor")
+
+
+def test_predict_cli_and_eval_read_the_csv(export, tmp_path, capsys):
+    from sufleca.cli import main
+    from sufleca.eval.scan2cad import read_predictions_csv
+
+    _, root = export
+    out = tmp_path / "pred.csv"
+    assert main(["predict", "--data", str(root), "--out", str(out), "--model", "random", "--no-progress",
+                 "--pool-cache", str(tmp_path / "pools")]) == 0
+    assert "wrote" in capsys.readouterr().out
+    rows = _csv(out)[1:]
+    preds = read_predictions_csv(out)
+    assert len(preds) == sum(r[-1] == "ok" for r in rows) > 0  # rows without a pose are skipped
+    assert main(["predict", "--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert main(["predict", "--data", str(root), "--out", str(tmp_path), "--model", "random"]) == 2
+    assert "is a folder" in capsys.readouterr().err
