@@ -53,5 +53,15 @@ def test_invalid_verify_values(bad):
 
 def test_verify_active_only_when_it_adds_hypotheses_or_refines():
     assert VerifyConfig().active and not VerifyConfig(enabled=False).active
-    assert not VerifyConfig(n_views=1, turns=1, refine_iters=0).active
-    assert VerifyConfig(n_views=1, turns=1, refine_iters=3).active
+    # point agreement: views, turns or the translation ICP
+    assert not VerifyConfig(mode="points", n_views=1, turns=1, refine_iters=0).active
+    assert VerifyConfig(mode="points", n_views=1, turns=1, refine_iters=3).active
+    # render-and-compare: views, turns or the refinement
+    from sufleca.config import RenderCompareConfig
+
+    assert not VerifyConfig(n_views=1, render=RenderCompareConfig(turns=1, refine_rounds=0)).active
+    assert not VerifyConfig(n_views=1, render=RenderCompareConfig(turns=1, refine_top=0)).active
+    assert VerifyConfig(n_views=1, render=RenderCompareConfig(turns=1)).active  # it refines
+    assert VerifyConfig(n_views=1, render=RenderCompareConfig(turns=2, refine_rounds=0)).active
+    with pytest.raises(ConfigError, match="mode"):
+        VerifyConfig(mode="pixels")
