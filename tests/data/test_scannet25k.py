@@ -165,3 +165,21 @@ def test_predict_cli_and_eval_read_the_csv(export, tmp_path, capsys):
     assert main(["predict", "--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
     assert main(["predict", "--data", str(root), "--out", str(tmp_path), "--model", "random"]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_eval_scenes_reads_the_predict_csv(export, tmp_path, capsys):
+    """Oracle rows (the true world poses) in the CSV: the scene-level protocol finds every object."""
+    import json as _json
+
+    from sufleca.cli import main
+    from sufleca.predict import _write_atomic
+
+    frames, root = export
+    data = ScanNet25k(root)
+    rows = [r for ref in data.frames for r in frame_rows(data, ref, _OracleAligner(frames))]
+    _write_atomic(tmp_path / "oracle.csv", rows, header=True)
+    assert main(["eval", "scenes", "--annotations", str(root / "full_annotations.json"), "--predictions",
+                 str(tmp_path / "oracle.csv"), "--out", str(tmp_path / "ev")]) == 0
+    ev = _json.loads((tmp_path / "ev" / "eval_scenes.json").read_text())
+    n_gt = len(read_annotations(root / "full_annotations.json"))
+    assert ev["n_gt"] == n_gt and ev["inst_acc"] == pytest.approx(100.0)

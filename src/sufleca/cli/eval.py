@@ -57,8 +57,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run)
     v = sub.add_parser("scenes", help="scene-level Vid2CAD protocol on per-frame predictions (JSON lines)",
                        description="Pool per-frame predictions per scene, NMS, cap, greedy matching.")
-    _common(v, "JSON lines of per-frame predictions with camera poses (see sufleca.eval.scan2cad)", "mixed")
+    _common(v, "JSON lines of per-frame predictions with camera poses (see sufleca.eval.scan2cad), or the CSV "
+               "of `sufleca predict` (world poses)", "mixed")
     v.set_defaults(func=run)
+
+
+def _frame_predictions(path: str) -> list:
+    """Per-frame predictions from JSON lines, or from a ``sufleca predict`` CSV (world poses: the
+    camera pose is the identity, the frame is the row's source)."""
+    if not str(path).lower().endswith(".csv"):
+        return read_frame_predictions(path)
+    from ..eval.protocol import FramePrediction
+    from ..types import Transform9D
+
+    return [FramePrediction(p.scene_id, p.source, p.category, p.T_world_from_cad, Transform9D.identity(),
+                            p.detection_score, p.fit_score, p.symmetry, p.cad_id)
+            for p in read_predictions_csv(path)]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         title = "scan-level (Scan2CAD benchmark matching)"
     else:
         config = ProtocolConfig.from_dict(options)
-        ev = evaluate_frames(read_frame_predictions(args.predictions), gts, config)
+        ev = evaluate_frames(_frame_predictions(args.predictions), gts, config)
         title = "scene-level (Vid2CAD protocol: pooled, NMS, per-class cap)"
     print(f"{title}; GT centre convention {args.center!r}; ranking {args.ranking!r}; "
           f"{len(ev.pred_records)} predictions, {ev.n_gt} GT instances")
