@@ -6,13 +6,15 @@ Every reader raises ``InputError`` with one line naming the file (or the value) 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from .errors import InputError
-from .types import Camera
+from .types import Camera, json_safe
 
 
 def first_line(exc: BaseException) -> str:
@@ -48,6 +50,11 @@ _CANDIDATE_DEPTH_SCALES = ((1.0, "metres"), (10.0, "decimetres"), (100.0, "centi
                            (1000.0, "millimetres"), (5000.0, "1/5000 m (TUM/Kinect)"), (10000.0, "0.1 mm"))
 
 
+def default_depth_scale(path: str | Path) -> float:
+    """Depth units per metre when none is given: 1 (metres) for ``.npy``, 1000 (millimetres) else."""
+    return 1.0 if Path(path).suffix.lower() == ".npy" else 1000.0
+
+
 def read_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray:
     """A depth map -> (H,W) float32 metres, 0 = invalid.
 
@@ -68,13 +75,13 @@ def read_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray
             raise InputError(f"depth: cannot read {p}: {first_line(exc)}") from None
         if not (np.issubdtype(d.dtype, np.number) and not np.iscomplexobj(d)):
             raise InputError(f"depth: {p} holds {d.dtype} values, not numbers")
-        d = np.asarray(d, dtype=np.float32) / float(depth_scale or 1.0)
+        d = np.asarray(d, dtype=np.float32) / float(depth_scale or default_depth_scale(p))
     else:
         img = _open_image(p, "depth")
         if img.mode in ("1", "L", "P", "LA", "RGB", "RGBA", "CMYK", "YCbCr"):
             raise InputError(f"depth: {p} is an 8-bit image (mode {img.mode}), which cannot hold metric depth: "
                              "give a 16-bit PNG (with --depth-scale) or a .npy in metres")
-        d = np.asarray(img, dtype=np.float32) / float(depth_scale or 1000.0)
+        d = np.asarray(img, dtype=np.float32) / float(depth_scale or default_depth_scale(p))
     if d.ndim == 3 and d.shape[2] == 1:
         d = d[..., 0]
     if d.ndim != 2:
@@ -170,6 +177,18 @@ def read_mapping_file(path: str | Path, what: str) -> dict:
     if not isinstance(data, dict):
         raise InputError(f"{what}: {p} must hold a mapping")
     return data
+
+
+def write_json_atomic(path: str | Path, obj: Any, indent: int = 2, nan_to_null: bool = True) -> Path:
+    """``obj`` as strict JSON in ``path``, through a temporary sibling renamed into place (a reader never
+    sees a half-written file); creates the parent folder. ``nan_to_null``: NaN/inf become null
+    (``types.json_safe``); else they raise ValueError."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(json_safe(obj) if nan_to_null else obj, indent=indent, allow_nan=False) + "\n")
+    tmp.replace(p)
+    return p
 
 
 def save_torch_atomic(obj, path: str | Path) -> Path:

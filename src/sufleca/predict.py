@@ -54,7 +54,6 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
     ``no_mask`` / ``cad_missing`` (and empty pose columns); an alignment that fails gets its status.
     """
     from .geometry.transforms import compose, quat_from_matrix
-    from .render.mesh import load_mesh
 
     frame = data.load(ref)
     rows = []
@@ -68,7 +67,7 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
             fixed[det.index] = "cad_missing"
         else:
             masks.append(mask)
-            cads.append(load_mesh(path))
+            cads.append(path)  # the Aligner loads each CAD file once and keeps it
             dets.append(det)
     results = dict(zip([d.index for d in dets], aligner.align_many(
         frame.image, frame.depth, frame.camera, masks, cads, [d.object_score for d in dets]))) if dets else {}
@@ -148,6 +147,7 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     try:
         if workers == 1:
             _init_worker(model, device, cache, config, one_thread=False)
+            _worker["data"], _worker["data_key"] = data, args
             for i in todo:
                 _run_frame(*args, i, str(parts))
                 bar.update(1)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
@@ -56,7 +55,14 @@ def load_config_file(path: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io import check_depth_units, parse_intrinsics, read_depth, read_image, read_mask
+    from ..io import (
+        check_depth_units,
+        default_depth_scale,
+        parse_intrinsics,
+        read_depth,
+        read_image,
+        read_mask,
+    )
     from ..models.registry import resolve_device
     from ..render.mesh import check_cad_units, load_mesh
     from .outputs import prepare_out_dir, write_alignment_outputs
@@ -78,8 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if not np.any(depth[mask] > 0):
         raise InputError(f"depth: {args.depth} has no valid pixel inside the mask")
     if not args.no_unit_check:
-        scale = args.depth_scale or (1.0 if Path(args.depth).suffix.lower() == ".npy" else 1000.0)
-        check_depth_units(depth, mask, args.depth, scale)
+        check_depth_units(depth, mask, args.depth, args.depth_scale or default_depth_scale(args.depth))
     if not (np.isfinite(args.cad_scale) and args.cad_scale > 0):
         raise InputError(f"--cad-scale: must be a positive number, got {args.cad_scale}")
     config = load_config_file(args.config)
@@ -147,7 +152,7 @@ def summary_line(result) -> str:
     fit = "n/a" if result.fit_score is None or not np.isfinite(result.fit_score) else f"{result.fit_score:.2f}"
     line = (f"status {result.status}  view {result.view}  correspondences {result.n_correspondences}  "
             f"inliers {result.n_inliers}  fit {fit}  {t:.0f} ms")
-    unc = getattr(result, "uncertainty", None)
+    unc = result.uncertainty
     if unc is not None:
         line += (f"  std rot {np.max(unc.rotation_deg):.1f} deg, t {np.max(unc.translation_cm):.1f} cm, "
                  f"s {np.max(unc.scale_pct):.1f} %")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -10,8 +9,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..io import write_json_atomic
 from ..render.mesh import Mesh
-from ..types import AlignmentResult, Camera, json_safe
+from ..types import AlignmentResult, Camera
 from ..viz import export_scene, overlay, save_png
 
 
@@ -28,11 +28,7 @@ def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
     return out
 
 
-def write_json(path: Path, payload: Any) -> None:
-    """``payload`` as strict JSON (NaN/inf written as null), indented, through a temporary file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(json_safe(payload), indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
+write_json = write_json_atomic  # result.json / retrieval.json: strict JSON, NaN/inf as null
 
 
 def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, results: Sequence[AlignmentResult],

@@ -59,6 +59,11 @@ FORMAT_VERSION = 1
 
 CATEGORIES = ("bathtub", "bed", "bin", "bookshelf", "cabinet", "chair", "display", "sofa", "table")
 SYMMETRIES = ("__SYM_NONE", "__SYM_ROTATE_UP_2", "__SYM_ROTATE_UP_4", "__SYM_ROTATE_UP_INF")
+# ShapeNet synset ids of the nine Scan2CAD benchmark classes
+CATID_TO_CLASS = {"02808440": "bathtub", "02818832": "bed", "02747177": "bin", "02871439": "bookshelf",
+                  "02933112": "cabinet", "03001627": "chair", "03211117": "display", "04256520": "sofa",
+                  "04379243": "table"}
+CLASS_TO_CATID = {v: k for k, v in CATID_TO_CLASS.items()}
 
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 

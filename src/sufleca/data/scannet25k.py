@@ -30,12 +30,10 @@ from PIL import Image
 
 from ..errors import InputError
 from ..types import Camera, Transform9D
+from .dataset import CATID_TO_CLASS, CLASS_TO_CATID, _read_json
 
 DEPTH_FOLDERS = {"true": "true_depth", "finetuned": "finetuned_depth"}
-CATID_TO_CLASS = {"02747177": "bin", "02808440": "bathtub", "02818832": "bed", "02871439": "bookshelf",
-                  "02933112": "cabinet", "03001627": "chair", "03211117": "display", "04256520": "sofa",
-                  "04379243": "table"}
-CLASS_TO_CATID = {v: k for k, v in CATID_TO_CLASS.items()}
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,15 +76,6 @@ class LoadedFrame:
     labels: np.ndarray
     camera: Camera
     T_world_from_cam: Transform9D
-
-
-def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
 
 
 def read_matrix(path: Path, what: str) -> np.ndarray:

@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from ..config import AlignerConfig
 from ..errors import InputError, StaleCacheError
+from ..io import write_json_atomic
 from ..types import TIMING_KEYS, AlignmentResult, Observation, Transform9D
 from .errors import AccuracyConfig, PoseErrors, pose_errors
 from .protocol import summarize_accuracy
@@ -489,7 +490,4 @@ def _make_command(dataset: Any) -> str | None:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, obj, indent=1, nan_to_null=False)  # a NaN in a summary is a bug: raise

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from ..data.dataset import CATID_TO_CLASS, CLASS_TO_CATID
 from ..errors import InputError
 from ..geometry.transforms import matrix_from_quat, quat_from_matrix
 from ..types import Transform9D
@@ -54,18 +55,6 @@ from .errors import SYM_NONE, SYMMETRIES
 from .protocol import FramePrediction, GTInstance, Prediction
 
 #: ShapeNet synset id -> Scan2CAD benchmark class.
-CATID_TO_CLASS = {
-    "02808440": "bathtub",
-    "02818832": "bed",
-    "02747177": "bin",
-    "02871439": "bookshelf",
-    "02933112": "cabinet",
-    "03001627": "chair",
-    "03211117": "display",
-    "04256520": "sofa",
-    "04379243": "table",
-}
-CLASS_TO_CATID = {v: k for k, v in CATID_TO_CLASS.items()}
 CLASS_ALIASES = {"trashbin": "bin", "trash bin": "bin", "trash_bin": "bin", "bookcase": "bookshelf"}
 CENTER_CONVENTIONS = ("none", "scan2cad")
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import Camera, Transform9D
+from .camera import lift_pixels
 from .transforms import rotation_about_axis
 
 IMAGE_UP_CAM = np.array([0.0, -1.0, 0.0])  # OpenCV camera: image rows grow downwards
@@ -32,8 +33,8 @@ def depth_normals(depth: np.ndarray, camera: Camera, patch: int = 24, min_valid:
     if gh == 0 or gw == 0:
         return np.zeros((0, 3))
     D = D[: gh * patch, : gw * patch]
-    v, u = np.mgrid[0:gh * patch, 0:gw * patch].astype(np.float64)
-    X = np.stack([(u - camera.cx) / camera.fx * D, (v - camera.cy) / camera.fy * D, D], axis=-1)
+    v, u = np.mgrid[0:gh * patch, 0:gw * patch]
+    X = lift_pixels(u, v, D, camera)
     valid = (D > 0).reshape(gh, patch, gw, patch).transpose(0, 2, 1, 3).reshape(gh * gw, -1)
     X = X.reshape(gh, patch, gw, patch, 3).transpose(0, 2, 1, 3, 4).reshape(gh * gw, -1, 3)
     cnt = valid.sum(axis=1)

@@ -254,10 +254,14 @@ def _gain(d2: np.ndarray, threshold: float, magsac: bool) -> float:
     return float(np.sum(1.0 - rho / rho_tau))
 
 
+def within_scale_bounds(s: np.ndarray, min_scale: float, max_scale: float, max_aspect: float) -> bool:
+    """Whether a per-axis scale (3,) lies in ``[min_scale, max_scale]`` with ``max(s)/min(s) < max_aspect``
+    (the bounds every RANSAC hypothesis and every refined pose must keep)."""
+    return bool(s.min() >= min_scale and s.max() <= max_scale and s.max() < max_aspect * s.min())
+
+
 def _within_bounds(T: Transform9D, cfg: RansacConfig) -> bool:
-    s = T.s
-    return bool(s.min() >= cfg.min_scale and s.max() <= cfg.max_scale
-                and s.max() < cfg.max_aspect * s.min())
+    return within_scale_bounds(T.s, cfg.min_scale, cfg.max_scale, cfg.max_aspect)
 
 
 def _failed(N: int, n_it: int, thr: float, message: str) -> RansacResult:

@@ -9,14 +9,15 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from ..geometry.camera import project
+from ..geometry.camera import lift_pixels, project
 from ..geometry.procrustes import gauss_newton_plane_step
 from ..geometry.sampling import even_subsample
 from ..render.mesh import Mesh
 from ..render.renderer import Renderer, RenderOutput
+from ..robust.ransac import within_scale_bounds
 from ..types import Transform9D
 from .crop import CropView
-from .scoring import RenderScore, score_pose
+from .scoring import RenderScore, free_space_pixels, score_pose
 
 MIN_PAIRS = 12  # fewer paired points than this end the refinement (the fit would be ill-posed)
 SILHOUETTE_PULL = 1.0  # point-to-point weight of the silhouette pairs (surface pairs: 1, point-to-plane)
@@ -41,7 +42,7 @@ def _free_space_targets(out: RenderOutput, view: CropView, tau: float) -> tuple[
     nearest crop pixel where the object may be (the mask, no depth, or a surface nearer than the
     object: an occluder). Returns ((K,) bool, (K,3) camera frame; NaN where not free)."""
     seen = out.instance > 0
-    free = seen & ~view.mask & (view.depth > 0) & (view.depth > out.depth + tau)
+    free = seen & free_space_pixels(out.depth, view, tau)
     targets = np.full((int(seen.sum()), 3), np.nan)
     flags = free[seen]
     # where the object may be: the mask, no depth, or a surface nearer than the object (an occluder;
@@ -51,18 +52,10 @@ def _free_space_targets(out: RenderOutput, view: CropView, tau: float) -> tuple[
     if free.any() and allowed.any():
         _, (ti, tj) = ndimage.distance_transform_edt(~allowed, return_indices=True)
         vs, us = np.nonzero(free)
-        z = out.depth[vs, us].astype(np.float64)
-        u_t, v_t = tj[vs, us].astype(np.float64), ti[vs, us].astype(np.float64)
-        cam = view.camera
-        targets[flags] = np.stack([(u_t - cam.cx) / cam.fx * z, (v_t - cam.cy) / cam.fy * z, z], axis=1)
+        targets[flags] = lift_pixels(tj[vs, us], ti[vs, us], out.depth[vs, us], view.camera)
     else:
         flags = np.zeros_like(flags)
     return flags, targets
-
-
-def _scales_ok(s: np.ndarray, bounds: tuple[float, float, float]) -> bool:
-    lo, hi, aspect = bounds
-    return bool(np.all(np.isfinite(s)) and s.min() >= lo and s.max() <= hi and s.max() / s.min() < aspect)
 
 
 def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, start_render: RenderOutput | None,
@@ -130,7 +123,7 @@ def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, sta
             n = np.concatenate([N_T[j[use_o]], N_T[use_m]])
             T = gauss_newton_plane_step(p, q, n, T, plane_weight=np.where(sil, 0.0, 1.0),
                                         point_weight=np.where(sil, silhouette_weight, POINT_REGULARISER))
-        if T is best_T or not _scales_ok(T.s, scale_bounds):
+        if T is best_T or not np.all(np.isfinite(T.s)) or not within_scale_bounds(T.s, *scale_bounds):
             break
         score, new_out = score_pose(mesh, T, view, tau, weights, renderer)
         renders += 1

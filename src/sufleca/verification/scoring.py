@@ -55,6 +55,13 @@ class RenderScore:
                 "n_rendered": int(self.n_rendered)}
 
 
+def free_space_pixels(rendered_depth: np.ndarray, view: CropView, tau: float) -> np.ndarray:
+    """(size, size) bool: rendered pixels outside the mask where the observed depth is valid and more
+    than ``tau`` farther than the render (``F`` of the module docstring)."""
+    Dr = np.asarray(rendered_depth)
+    return (Dr > 0) & ~view.mask & (view.depth > 0) & (view.depth > Dr + tau)
+
+
 def compare(rendered_depth: np.ndarray, view: CropView, tau: float, weights: tuple[float, float, float]
             ) -> RenderScore:
     """Score a rendered depth map (size, size; 0 = background) against ``view`` (module docstring).
@@ -73,7 +80,7 @@ def compare(rendered_depth: np.ndarray, view: CropView, tau: float, weights: tup
     agree = np.zeros_like(Dr)
     agree[both] = 1.0 - np.minimum(np.abs(Dr[both] - Do[both]), tau) / tau
     A = float(agree.sum() / Mv.sum())
-    free = R & ~M & (Do > 0) & (Do > Dr + tau)
+    free = free_space_pixels(Dr, view, tau)
     n_free = int(free.sum())
     n_hit = int((M & R).sum())
     S = n_hit / (int(M.sum()) + n_free)

@@ -101,9 +101,12 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
     step = 4 // cfg.turns
     hyps: list[Hypothesis] = []
 
-    def penalty(T: Transform9D) -> tuple[float, float | None]:
+    def penalty(T: Transform9D, turned: bool) -> tuple[float, float | None]:
+        """What a hypothesis's total loses: anisotropy, tilt, and the margin of a turned pose (the
+        correspondence fit's own orientation is preferred); and its tilt (None without up_cam)."""
         tilt = None if up_cam is None else tilt_deg(T, mesh.up, up_cam)
-        return cfg.anisotropy_weight * anisotropy(T.s) + (0.0 if tilt is None else cfg.tilt_weight * tilt / 90.0), tilt
+        return (cfg.anisotropy_weight * anisotropy(T.s) + (0.0 if tilt is None else cfg.tilt_weight * tilt / 90.0)
+                + (cfg.turn_margin if turned else 0.0)), tilt
 
     bases = [(v, T, False) for v, T in fits]
     if up_cam is not None:
@@ -113,8 +116,7 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
         for k in range(0, 4, step):
             Tk = turned_pose(T, k, lo, hi, mesh.up)
             sc, out = score_pose(mesh, Tk, view, tau, weights)
-            pen, tilt = penalty(Tk)
-            pen += cfg.turn_margin if k else 0.0  # the fit's own orientation is preferred
+            pen, tilt = penalty(Tk, k != 0)
             hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
     n_renders = len(hyps)
     order = sorted(range(len(hyps)), key=lambda i: (-hyps[i].total, i))  # stable: earlier wins ties
@@ -134,7 +136,7 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
             ref = refine_pose(mesh, h.T_cam_from_cad, h.score, h.render, view, X_ref, tau, weights,
                               cfg.refine_rounds, cfg.icp_steps, scale_bounds)
             n_renders += ref.renders
-            total = ref.score.score - penalty(ref.T_cam_from_cad)[0] - (cfg.turn_margin if h.turn_deg else 0.0)
+            total = ref.score.score - penalty(ref.T_cam_from_cad, h.turn_deg != 0)[0]
             if total > best_total + 1e-9:
                 best_i, best_T, best_score, best_total, best_steps = i, ref.T_cam_from_cad, ref.score, total, ref.steps
     confident = (not best_score.failed and best_score.depth_agreement >= cfg.confident_depth
