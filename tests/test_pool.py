@@ -1,3 +1,4 @@
+import dataclasses
 import os
 
 import numpy as np
@@ -274,3 +275,45 @@ def test_pool_of_a_cad_in_other_units_is_not_empty(featurizer, renderer, factor)
     assert (pool.n_match > 0).all()
     if factor > 1:  # at this size the views' radius offset is negligible: every view as full as before
         np.testing.assert_array_equal(pool.n_match, reference.n_match)
+
+
+def test_rgbn_model_pools_are_keyed_apart_and_read_the_render_depth(tmp_path):
+    import torch
+
+    from sufleca.models.feature_model import FeatureModel, FeatureModelConfig
+
+    torch.manual_seed(0)
+    cfg = FeatureModelConfig(input_size=64, dim=8, n_bins=6, hidden=16, noc_hidden=8,
+                             cnn_channels=(8, 8, 16, 16), cnn_blocks=(1, 1, 1, 1), inputs="rgbn")
+    model = FeatureModel(cfg).eval()
+    renderer = Renderer(96, 96)
+    try:
+        mesh = coloured_box()
+        built = build_pool(mesh, model, CFG, renderer)
+        assert built.key.inputs == "rgbn"
+        assert (built.n_select > 0).all()
+        # an rgb key that is otherwise identical names the inputs as the difference, and a
+        # different file name: an rgb pool never serves an rgbn model
+        as_rgb = PoolKey(built.key.weights_hash, built.key.input_size, built.key.views_hash, built.key.mesh_hash)
+        assert as_rgb.file_stem() != built.key.file_stem()
+        path = save_pool(built, tmp_path / "p.npz")
+        with pytest.raises(StaleCacheError, match="model inputs rgbn != rgb"):
+            load_pool(path, expected=as_rgb)
+        assert_pools_equal(load_pool(path, expected=built.key), built)
+        # the descriptors depend on the rendered depth: the same views with flattened depth differ
+        import sufleca.pool as pool_mod
+
+        real_render = renderer.render
+
+        def flat_depth(*a, **kw):
+            out = real_render(*a, **kw)
+            return dataclasses.replace(out, depth=np.where(out.depth > 0, np.float32(2.0), np.float32(0.0)))
+
+        renderer.render = flat_depth
+        try:
+            flat = pool_mod.build_pool(mesh, model, CFG, renderer)
+        finally:
+            renderer.render = real_render
+        assert np.abs(flat.select_desc - built.select_desc).max() > 1e-3
+    finally:
+        renderer.release()

@@ -17,9 +17,11 @@ from sufleca.errors import ConfigError, InputError
 from sufleca.models.base import crop_padded, images_to_tensor, square_crop_box
 from sufleca.models.feature_model import FeatureModelConfig, read_model_file
 from sufleca.train import (
+    NORMAL_QUANT,
     TrainConfig,
     augment_batch,
     build_crop_set,
+    concat_crop_sets,
     evaluate_noc,
     load_checkpoint,
     lr_at,
@@ -422,3 +424,51 @@ def test_object_crop_workers_match_single_process():
     one = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=1, progress=False)
     two = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=2, progress=False)
     _same_crops(one, two)
+
+
+def _bumpy(frames):
+    """The frames with a depth that bulges towards the camera on each disc (normals vary)."""
+    import dataclasses
+
+    out = []
+    for fr in frames:
+        inst = fr.instance_gt
+        depth = np.full(inst.shape, 2.0, np.float32)
+        vv, uu = np.mgrid[0:inst.shape[0], 0:inst.shape[1]].astype(np.float32)
+        depth -= 0.3 * np.exp(-(((uu - 40) ** 2 + (vv - 50) ** 2) / 300.0)).astype(np.float32)
+        out.append(dataclasses.replace(fr, depth=depth, depth_gt=depth))
+    return out
+
+
+def test_rgbn_crops_carry_the_pipelines_normals_and_train(tmp_path):
+    from sufleca.models.base import model_inputs
+    from sufleca.models.feature_model import FeatureModel
+
+    frames = _bumpy(synthetic_frames(3, seed=4))
+    exact = build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False, with_normals=True)
+    assert exact.normals is not None and exact.normals.shape == (len(exact), 3, 64, 64)
+    assert build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False).normals is None
+    # the cached normals of a pipeline crop are what the model reads for that crop at run time
+    model = FeatureModel(TINY_MODEL.replace(inputs="rgbn")).eval()
+    fr = frames[0]
+    x0, y0, s = square_crop_box(fr.masks == 1, 0.15)
+    x = model_inputs(model, crop_padded(fr.rgb, x0, y0, s), crop_padded(fr.depth, x0, y0, s),
+                     fr.camera.cropped(x0, y0, s, s))
+    cached = exact.normals[0].float() / NORMAL_QUANT
+    assert (cached - x[0, 3:]).abs().max() < 1.5 / NORMAL_QUANT
+    assert float(x[0, 3:].std(dim=(1, 2)).max()) > 0.05  # the bump makes them vary
+    ctx = build_crop_set(frames, 64, 0.15, 1.3, 50, progress=False, with_normals=True)
+    b = augment_batch(ctx, torch.arange(len(ctx)), 64, 32, 0.0, 0.0, 0.3, torch.Generator().manual_seed(0))
+    assert b["images"].shape == (len(ctx), 6, 64, 64)
+    # colour jitter leaves the normals alone; unjittered boxes give the pipeline crop's normals
+    assert (b["images"][:, 3:] - exact.normals.float() / NORMAL_QUANT).abs().mean() < 0.05
+    with pytest.raises(InputError, match="normals"):
+        concat_crop_sets(exact, build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False))
+    with pytest.raises(InputError, match="inputs are 'rgb'"):
+        evaluate_noc(FeatureModel(TINY_MODEL, with_noc_head=True), exact)
+    # a few steps of rgbn training run and validate
+    res = train(TrainConfig(model=TINY_MODEL.replace(inputs="rgbn"), epochs=1, batch_size=2, max_steps=3,
+                            min_object_pixels=50, num_threads=1, checkpoint_every=0),
+                out_dir=tmp_path / "run", train_crops=ctx, val_crops=exact, progress=False)
+    assert res.step == 3 and np.isfinite(res.best_val["mean"])
+    assert read_model_file(res.model_path)["config"]["inputs"] == "rgbn"

@@ -171,7 +171,7 @@ class Aligner:
             import torch
 
             with torch.no_grad():
-                fmap = self.model.feature_maps(observations[0].image)[0]
+                fmap = self.model.feature_maps(observations[0].image, observations[0].depth, observations[0].camera)[0]
             fmap_ms = (time.perf_counter() - t0) * 1e3 / len(observations)
         results = []
         for obs, cad in zip(observations, cads):
@@ -237,7 +237,7 @@ class Aligner:
                 desc = sample_feature_map(fmap, pix, obs.camera.width, obs.camera.height).cpu().numpy()
         else:
             desc = self.model.featurize_points(obs.image, pix, crop_mask=obs.mask,
-                                               crop_margin=cfg.pool.crop_margin)
+                                               crop_margin=cfg.pool.crop_margin, depth=obs.depth, camera=obs.camera)
         desc = np.ascontiguousarray(desc, dtype=np.float32)
         timer.lap("featurize")
 

@@ -56,10 +56,12 @@ class PoolKey:
     views_hash: str  # PoolConfig.config_hash(): views, n_select/n_match points, background seed
     mesh_hash: str
     version: int = POOL_FORMAT_VERSION
+    inputs: str = "rgb"  # what the model reads (models.base.INPUTS): an rgb pool never serves an rgbn model
 
     @classmethod
     def for_build(cls, mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig) -> PoolKey:
-        return cls(str(featurizer.weights_hash), int(featurizer.input_size), cfg.config_hash(), mesh_hash(mesh))
+        return cls(str(featurizer.weights_hash), int(featurizer.input_size), cfg.config_hash(), mesh_hash(mesh),
+                   inputs=str(getattr(featurizer, "inputs", "rgb")))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -67,7 +69,7 @@ class PoolKey:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PoolKey:
         return cls(str(d["weights_hash"]), int(d["input_size"]), str(d["views_hash"]), str(d["mesh_hash"]),
-                   int(d["version"]))
+                   int(d["version"]), str(d.get("inputs", "rgb")))
 
     def differences(self, other: PoolKey) -> list[str]:
         """Human-readable list of what differs from ``other`` (empty when equal)."""
@@ -82,11 +84,14 @@ class PoolKey:
             out.append(f"mesh hash {self.mesh_hash} != {other.mesh_hash}")
         if self.version != other.version:
             out.append(f"format version {self.version} != {other.version}")
+        if self.inputs != other.inputs:
+            out.append(f"model inputs {self.inputs} != {other.inputs}")
         return out
 
     def file_stem(self) -> str:
         """``<mesh_hash>-<8 hex of the rest of the key>``: a cache file name for this key."""
-        rest = json.dumps([self.weights_hash, self.input_size, self.views_hash, self.version])
+        rest = json.dumps([self.weights_hash, self.input_size, self.views_hash, self.version]
+                          + ([] if self.inputs == "rgb" else [self.inputs]))
         return f"{self.mesh_hash}-{hashlib.sha256(rest.encode()).hexdigest()[:8]}"
 
 
@@ -189,6 +194,7 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
     backgrounds = _view_backgrounds(cfg, len(views))
     near, far = _clip_planes(mesh, views, cfg.views.near, cfg.views.far)
     images, pixel_sets, xyz_sets = [], [], []
+    depths, cameras = [], []  # read by rgbn models only
     for view, bg in zip(views, backgrounds):
         out = renderer.render(view.camera, [(mesh, view.T_cam_from_cad)], background=tuple(int(c) for c in bg),
                               near=near, far=far)
@@ -199,13 +205,17 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
         sel = mat[: cfg.n_select_points] if cfg.n_select_points <= cfg.n_match_points else \
             fps(xyz, cfg.n_select_points, seed=cfg.background_seed)
         pix = np.stack([us, vs], axis=1).astype(np.float32)
-        image = out.rgb
+        image, depth, camera = out.rgb, out.depth, view.camera
         if cfg.crop_margin is not None and len(us):
             # the same square crop around the object that the aligner takes around an instance
             x0, y0, side = square_crop_box(out.instance == 1, cfg.crop_margin)
             image = crop_padded(out.rgb, x0, y0, side)
+            depth = crop_padded(out.depth, x0, y0, side)
+            camera = view.camera.cropped(x0, y0, side, side)
             pix = pix - np.array([x0, y0], np.float32)
         images.append(image)
+        depths.append(depth)
+        cameras.append(camera)
         pixel_sets.append((pix[sel], pix[mat]))
         xyz_sets.append(xyz[mat])
 
@@ -219,12 +229,12 @@ def build_pool(mesh: Mesh, featurizer: DenseFeaturizer, cfg: PoolConfig | None =
     with torch.no_grad():
         # crops differ in size, so featurise them one by one (exactly as featurize_points does)
         same_size = len({im.shape for im in images}) == 1
-        fmaps = featurizer.feature_maps(np.stack(images)) if same_size else None
+        fmaps = featurizer.feature_maps(np.stack(images), depths, cameras) if same_size else None
         for v, ((pix_s, pix_m), xyz) in enumerate(zip(pixel_sets, xyz_sets)):
             n_select[v], n_match[v] = len(pix_s), len(pix_m)
             if len(pix_s) + len(pix_m) == 0:
                 continue
-            fmap = fmaps[v] if fmaps is not None else featurizer.feature_maps(images[v])[0]
+            fmap = fmaps[v] if fmaps is not None else featurizer.feature_maps(images[v], depths[v], cameras[v])[0]
             h, w = images[v].shape[:2]
             desc = sample_feature_map(fmap, np.concatenate([pix_s, pix_m]), w, h).cpu().numpy()
             # quantise once, here, so that save -> load gives back exactly these values

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from .config import ConfigBase, _check
 from .data.objects import ObjectRenderConfig
 from .errors import ConfigError, InputError
+from .geometry.normals import model_input_normals
 from .io import load_torch_file, save_torch_atomic
 from .models.base import crop_padded, images_to_tensor, square_crop_box
 from .models.feature_model import FeatureModel, FeatureModelConfig, save_model
@@ -50,6 +51,7 @@ from .models.noc_head import noc_expectation, noc_loss, symmetric_noc_error, sym
 
 CHECKPOINT_FORMAT = "sufleca-train-checkpoint"
 MAX_INSTANCES = 16  # instances per crop that get supervised (the rest of the crop is ignored)
+NORMAL_QUANT = 127  # cached normals are int8: round(n * NORMAL_QUANT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,7 +182,8 @@ class CropSet:
     rgb: (N, 3, side, side) uint8; noc: (N, 3, side, side) float16, NaN where unannotated;
     inst: (N, side, side) int8 local instance index (-1 = none); sym: (N, MAX_INSTANCES) int64
     symmetry order per local index; target: (N,) int8 local index of the object the crop is about;
-    sources: (frame_id, instance_id) per crop.
+    sources: (frame_id, instance_id) per crop; normals: (N, 3, side, side) int8 camera-frame
+    normals times ``NORMAL_QUANT`` (0 = undefined), for ``rgbn`` models only (else None).
     """
 
     rgb: torch.Tensor
@@ -190,6 +193,7 @@ class CropSet:
     target: torch.Tensor
     sources: list[tuple[str, int]]
     context: float
+    normals: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.rgb.shape[0])
@@ -201,14 +205,17 @@ def _object_mask(frame: Any, instance_id: int) -> np.ndarray:
 
 
 def crop_frame_object(frame: Any, instance_id: int, margin: float, context: float,
-                      side: int, noc_filled: np.ndarray | None = None) -> dict[str, Any] | None:
+                      side: int, noc_filled: np.ndarray | None = None,
+                      with_normals: bool = False) -> dict[str, Any] | None:
     """The context crop around one object of a frame, or None when its mask is empty.
 
     The square box of ``square_crop_box(mask, margin)`` grown about its centre by ``context``
     (>= 1) is cut (zero / NaN padded outside the image) and resized to ``side``: RGB bilinear with
     antialiasing (as ``images_to_tensor``), NOC and instances nearest. Local instance indices number
     the annotated objects visible in the crop (the target first). ``noc_filled``: the frame's NOC
-    with NaN replaced by -1 (computed when not given).
+    with NaN replaced by -1 (computed when not given). ``with_normals`` adds ``normals``: the
+    crop's ``geometry.normals.model_input_normals`` of ``frame.depth`` at ``side`` (the function
+    the pipeline and the pools use), int8 (3, side, side).
     """
     mask = _object_mask(frame, instance_id)
     if not mask.any():
@@ -222,6 +229,11 @@ def crop_frame_object(frame: Any, instance_id: int, margin: float, context: floa
     H, W = mask.shape
     rgb = crop_padded(np.asarray(frame.rgb), cx0, cy0, sc)
     rgb_t = images_to_tensor(rgb, side)[0].mul(255).round().clamp(0, 255).to(torch.uint8)
+    normals_t = None
+    if with_normals:
+        depth = crop_padded(np.asarray(frame.depth, dtype=np.float32), cx0, cy0, sc)
+        n = np.nan_to_num(model_input_normals(depth, frame.camera.cropped(cx0, cy0, sc, sc), side), nan=0.0)
+        normals_t = torch.from_numpy(np.round(n * NORMAL_QUANT).astype(np.int8)).permute(2, 0, 1).contiguous()
     # nearest samples of the crop at the output grid (pixel centres), read straight from the frame
     pos = (np.arange(side) + 0.5) * (sc / side) - 0.5
     pix = np.clip(np.round(pos), 0, sc - 1).astype(np.int64)
@@ -249,11 +261,14 @@ def crop_frame_object(frame: Any, instance_id: int, margin: float, context: floa
     valid = (noc_s >= 0).all(dim=-1) & (local >= 0)
     noc_s[~valid] = float("nan")
     local[~valid] = -1
-    return {"rgb": rgb_t, "noc": noc_s.permute(2, 0, 1).to(torch.float16), "inst": local, "sym": sym}
+    out = {"rgb": rgb_t, "noc": noc_s.permute(2, 0, 1).to(torch.float16), "inst": local, "sym": sym}
+    if normals_t is not None:
+        out["normals"] = normals_t
+    return out
 
 
 def frame_crops(frame: Any, input_size: int, margin: float, context: float,
-                min_object_pixels: int) -> list[dict[str, Any]]:
+                min_object_pixels: int, with_normals: bool = False) -> list[dict[str, Any]]:
     """Crops (``crop_frame_object``) of every annotated object of one frame with at least
     ``min_object_pixels`` annotated pixels inside its input mask; each gets ``source``."""
     side = round(input_size * context)
@@ -266,7 +281,7 @@ def frame_crops(frame: Any, input_size: int, margin: float, context: float,
         mask = _object_mask(frame, obj.instance_id)
         if int((mask & annotated & (gt == obj.instance_id)).sum()) < min_object_pixels:
             continue
-        c = crop_frame_object(frame, obj.instance_id, margin, context, side, filled)
+        c = crop_frame_object(frame, obj.instance_id, margin, context, side, filled, with_normals)
         if c is None or not bool((c["inst"] == 0).any()):
             continue
         c["source"] = (str(frame.frame_id), int(obj.instance_id))
@@ -277,13 +292,15 @@ def frame_crops(frame: Any, input_size: int, margin: float, context: float,
 def _stack(crops: list[dict[str, Any]], context: float, desc: str, min_object_pixels: int) -> CropSet:
     if not crops:
         raise InputError(f"{desc}: no object with at least {min_object_pixels} annotated pixels")
+    normals = torch.stack([c["normals"] for c in crops]) if "normals" in crops[0] else None
     return CropSet(torch.stack([c["rgb"] for c in crops]), torch.stack([c["noc"] for c in crops]),
                    torch.stack([c["inst"] for c in crops]), torch.stack([c["sym"] for c in crops]),
-                   torch.zeros(len(crops), dtype=torch.int8), [c["source"] for c in crops], context)
+                   torch.zeros(len(crops), dtype=torch.int8), [c["source"] for c in crops], context, normals)
 
 
 def build_crop_set(frames: Sequence[Any], input_size: int, margin: float, context: float,
-                   min_object_pixels: int, desc: str = "crops", progress: bool = True) -> CropSet:
+                   min_object_pixels: int, desc: str = "crops", progress: bool = True,
+                   with_normals: bool = False) -> CropSet:
     """Crops of every annotated object with at least ``min_object_pixels`` annotated mask pixels.
 
     frames: a sequence of ``data.dataset.Frame`` (or objects with its fields). ``context = 1``
@@ -291,7 +308,7 @@ def build_crop_set(frames: Sequence[Any], input_size: int, margin: float, contex
     """
     crops: list[dict[str, Any]] = []
     for frame in tqdm(frames, desc=desc, disable=not progress, leave=False):
-        crops.extend(frame_crops(frame, input_size, margin, context, min_object_pixels))
+        crops.extend(frame_crops(frame, input_size, margin, context, min_object_pixels, with_normals))
     return _stack(crops, context, desc, min_object_pixels)
 
 
@@ -326,15 +343,15 @@ def _cache_path(cache_dir: str | Path | None, prefix: str, key: Mapping[str, Any
     return Path(cache_dir) / f"{prefix}_{digest}.pt"
 
 
-def _crop_job(args: tuple[int, int, float, float, int]) -> list[dict[str, Any]]:
-    i, input_size, margin, context, min_px = args
-    return _to_pipe(frame_crops(_WORKER_DS[i], input_size, margin, context, min_px))
+def _crop_job(args: tuple[int, int, float, float, int, bool]) -> list[dict[str, Any]]:
+    i, input_size, margin, context, min_px, with_normals = args
+    return _to_pipe(frame_crops(_WORKER_DS[i], input_size, margin, context, min_px, with_normals))
 
 
 def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, context: float,
                           min_object_pixels: int, limit: int | None = None, workers: int = 1,
                           cache_dir: str | Path | None = None, desc: str = "crops",
-                          progress: bool = True) -> CropSet:
+                          progress: bool = True, with_normals: bool = False) -> CropSet:
     """``build_crop_set`` over a ``FrameDataset`` folder, reading frames in ``workers`` processes.
 
     With ``cache_dir`` the result is stored there (``torch.save``) under a key of the dataset header,
@@ -344,16 +361,19 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
 
     ds = FrameDataset(root)
     n = len(ds) if limit is None else min(limit, len(ds))
-    cache = _cache_path(cache_dir, "crops", {"info": ds.info, "input_size": input_size, "margin": margin,
-                                             "context": context, "min_px": min_object_pixels, "n": n, "v": 1})
+    key = {"info": ds.info, "input_size": input_size, "margin": margin, "context": context,
+           "min_px": min_object_pixels, "n": n, "v": 1}
+    if with_normals:
+        key["normals"] = 1
+    cache = _cache_path(cache_dir, "crops", key)
     if cache is not None and cache.is_file():
         return _load_crop_cache(cache)
     crops: list[dict[str, Any]] = []
-    jobs = [(i, input_size, margin, context, min_object_pixels) for i in range(n)]
+    jobs = [(i, input_size, margin, context, min_object_pixels, with_normals) for i in range(n)]
     bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
     if workers <= 1:
         for i in range(n):
-            crops.extend(frame_crops(ds[i], input_size, margin, context, min_object_pixels))
+            crops.extend(frame_crops(ds[i], input_size, margin, context, min_object_pixels, with_normals))
             bar.update(1)
     else:
         ctx = multiprocessing.get_context("spawn")
@@ -371,7 +391,7 @@ def crop_set_from_dataset(root: str | Path, input_size: int, margin: float, cont
 def _load_crop_cache(path: Path) -> CropSet:
     blob = torch.load(path, map_location="cpu", weights_only=True)
     return CropSet(blob["rgb"], blob["noc"], blob["inst"], blob["sym"], blob["target"],
-                   [(str(a), int(b)) for a, b in blob["sources"]], float(blob["context"]))
+                   [(str(a), int(b)) for a, b in blob["sources"]], float(blob["context"]), blob.get("normals"))
 
 
 def _save_crop_cache(path: Path, cs: CropSet) -> None:
@@ -379,7 +399,8 @@ def _save_crop_cache(path: Path, cs: CropSet) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     torch.save({"rgb": cs.rgb, "noc": cs.noc, "inst": cs.inst, "sym": cs.sym, "target": cs.target,
-                "sources": [list(x) for x in cs.sources], "context": cs.context}, tmp)
+                "sources": [list(x) for x in cs.sources], "context": cs.context,
+                **({"normals": cs.normals} if cs.normals is not None else {})}, tmp)
     tmp.replace(path)
 
 
@@ -396,12 +417,12 @@ def _init_object_worker(size: int, threads: int) -> None:
     _WORKER_RENDERER = Renderer(size, size)
 
 
-def _object_chunk(renderer: Any, args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]
+def _object_chunk(renderer: Any, args: tuple[int, int, int, str, dict[str, Any], int, float, float, int, bool]
                   ) -> list[dict[str, Any]]:
     """The crops of one deterministic chunk of object renders (see ``object_crop_set``)."""
     from .data.objects import sample_object_render
 
-    chunk, count, seed, split, rcfg, input_size, margin, context, min_px = args
+    chunk, count, seed, split, rcfg, input_size, margin, context, min_px, with_normals = args
     cfg = ObjectRenderConfig.from_dict(rcfg)
     rng = np.random.default_rng([int(seed), int(chunk), 0x0B1EC7])
     side = round(input_size * context)
@@ -410,7 +431,7 @@ def _object_chunk(renderer: Any, args: tuple[int, int, int, str, dict[str, Any],
         frame = sample_object_render(renderer, rng, split, cfg)
         if int(frame.masks.sum()) < min_px:
             continue
-        c = crop_frame_object(frame, 1, margin, context, side)
+        c = crop_frame_object(frame, 1, margin, context, side, with_normals=with_normals)
         if c is None or not bool((c["inst"] == 0).any()):
             continue
         c["source"] = (f"object-{split}-{seed}", chunk * OBJECT_CHUNK + len(out))
@@ -418,14 +439,14 @@ def _object_chunk(renderer: Any, args: tuple[int, int, int, str, dict[str, Any],
     return out
 
 
-def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, float, int]) -> list[dict[str, Any]]:
+def _object_job(args: tuple[int, int, int, str, dict[str, Any], int, float, float, int, bool]) -> list[dict[str, Any]]:
     return _to_pipe(_object_chunk(_WORKER_RENDERER, args))
 
 
 def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, input_size: int, margin: float,
                     context: float, min_object_pixels: int, workers: int = 1,
                     cache_dir: str | Path | None = None, desc: str = "object renders",
-                    progress: bool = True) -> CropSet:
+                    progress: bool = True, with_normals: bool = False) -> CropSet:
     """``n`` object-centric renders (``data.objects``) cut like the room crops, as a ``CropSet``.
 
     Deterministic: chunk ``i`` of ``OBJECT_CHUNK`` renders draws from the seed ``(seed, i)``, so the
@@ -433,13 +454,15 @@ def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, inpu
     """
     if split not in ("train", "val", "test"):
         raise InputError(f"object renders: split {split!r} is not train, val or test")
-    cache = _cache_path(cache_dir, "objects", {"objects": cfg.to_dict(), "n": n, "seed": seed, "split": split,
-                                               "input_size": input_size, "margin": margin, "context": context,
-                                               "min_px": min_object_pixels, "v": 1})
+    key = {"objects": cfg.to_dict(), "n": n, "seed": seed, "split": split, "input_size": input_size,
+           "margin": margin, "context": context, "min_px": min_object_pixels, "v": 1}
+    if with_normals:
+        key["normals"] = 1
+    cache = _cache_path(cache_dir, "objects", key)
     if cache is not None and cache.is_file():
         return _load_crop_cache(cache)
     jobs = [(i, min(OBJECT_CHUNK, n - i * OBJECT_CHUNK), seed, split, cfg.to_dict(), input_size, margin, context,
-             min_object_pixels) for i in range(math.ceil(n / OBJECT_CHUNK))]
+             min_object_pixels, with_normals) for i in range(math.ceil(n / OBJECT_CHUNK))]
     crops: list[dict[str, Any]] = []
     bar = tqdm(total=n, desc=desc, disable=not progress, leave=False)
     if workers <= 1:
@@ -471,8 +494,12 @@ def concat_crop_sets(a: CropSet, b: CropSet) -> CropSet:
     if a.rgb.shape[1:] != b.rgb.shape[1:] or a.context != b.context:
         raise InputError(f"crop sets differ: {tuple(a.rgb.shape[1:])} context {a.context} vs "
                          f"{tuple(b.rgb.shape[1:])} context {b.context}")
+    if (a.normals is None) != (b.normals is None):
+        raise InputError("crop sets differ: one has normals, the other not")
+    normals = None if a.normals is None else torch.cat([a.normals, b.normals])
     return CropSet(torch.cat([a.rgb, b.rgb]), torch.cat([a.noc, b.noc]), torch.cat([a.inst, b.inst]),
-                   torch.cat([a.sym, b.sym]), torch.cat([a.target, b.target]), a.sources + b.sources, a.context)
+                   torch.cat([a.sym, b.sym]), torch.cat([a.target, b.target]), a.sources + b.sources, a.context,
+                   normals)
 
 
 def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size: int,
@@ -480,9 +507,11 @@ def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size:
                   generator: torch.Generator) -> dict[str, torch.Tensor]:
     """A training batch from cached context crops: jittered boxes and colours.
 
-    Returns images (B,3,S,S) float in [0,1]; noc (B,3,L,L) float32 NaN-masked; inst (B,L,L) int64;
-    sym (B, MAX_INSTANCES) int64 (S = input_size, L = loss_size). With zero jitter the box is the
-    exact pipeline crop (the central 1/context of the context crop).
+    Returns images (B,C,S,S) float: RGB in [0,1], then (crop sets with normals) the normals in
+    [-1, 1] resampled with the same box (C = 6; colour jitter touches RGB only); noc (B,3,L,L)
+    float32 NaN-masked; inst (B,L,L) int64; sym (B, MAX_INSTANCES) int64 (S = input_size,
+    L = loss_size). With zero jitter the box is the exact pipeline crop (the central 1/context of
+    the context crop).
     """
     B = idx.numel()
     g = generator
@@ -514,6 +543,10 @@ def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size:
         images = (images - grey) * factor((B, 1, 1, 1)) + grey  # saturation
         images = images * (1 + (torch.rand((B, 3, 1, 1), generator=g) * 2 - 1) * 0.05)  # white balance
         images = images.clamp(0, 1)
+    if crops.normals is not None:
+        normals = F.grid_sample(crops.normals[idx].float() / NORMAL_QUANT, grid, mode="bilinear",
+                                padding_mode="zeros", align_corners=False)
+        images = torch.cat([images, normals], dim=1)
     return {"images": images, "noc": noc_t, "inst": inst_t, "sym": crops.sym[idx]}
 
 
@@ -534,12 +567,17 @@ def evaluate_noc(model: FeatureModel, crops: CropSet, batch_size: int = 32,
         raise InputError(f"evaluate_noc: crops need context 1 (pipeline crops), got {crops.context}")
     if model.noc_head is None:
         raise InputError("evaluate_noc: the model has no NOC head")
+    if (crops.normals is not None) != (model.inputs == "rgbn"):
+        raise InputError(f"evaluate_noc: the model's inputs are {model.inputs!r} but the crops "
+                         f"{'have' if crops.normals is not None else 'lack'} normals")
     was = model.training
     model.eval()
     errs, per_obj = [], []
     for s in range(0, len(crops), batch_size):
         sl = slice(s, s + batch_size)
         x = crops.rgb[sl].to(device).float() / 255
+        if crops.normals is not None:
+            x = torch.cat([x, crops.normals[sl].to(device).float() / NORMAL_QUANT], dim=1)
         logits = model(x)["noc_logits"]
         logits = F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
         pred = noc_expectation(logits, model.config.n_bins).cpu()  # (b,3,S,S)
@@ -661,21 +699,22 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
     mcfg = cfg.model
     show = progress and rank == 0
     cache_dir = cfg.cache_dir if cfg.cache_dir is not None else out / "cache"
+    rgbn = mcfg.inputs == "rgbn"
     if train_crops is None:
         if not cfg.train_data:
             raise ConfigError("TrainConfig.train_data: a dataset folder is required")
         train_crops = crop_set_from_dataset(cfg.train_data, mcfg.input_size, cfg.crop_margin, train_context(cfg),
                                             cfg.min_object_pixels, cfg.max_train_frames, cfg.data_workers,
-                                            cache_dir, desc="train crops", progress=show)
+                                            cache_dir, desc="train crops", progress=show, with_normals=rgbn)
         if cfg.object_renders > 0:
             objs = object_crop_set(cfg.object_renders, cfg.seed, "train", cfg.object_render, mcfg.input_size,
                                    cfg.crop_margin, train_context(cfg), cfg.min_object_pixels, cfg.data_workers,
-                                   cache_dir, progress=show)
+                                   cache_dir, progress=show, with_normals=rgbn)
             train_crops = concat_crop_sets(train_crops, objs)
     if val_crops is None and cfg.val_data:
         val_crops = crop_set_from_dataset(cfg.val_data, mcfg.input_size, cfg.crop_margin, 1.0,
                                           cfg.min_object_pixels, cfg.max_val_frames, cfg.data_workers,
-                                          cache_dir, desc="val crops", progress=show)
+                                          cache_dir, desc="val crops", progress=show, with_normals=rgbn)
     loss_size = cfg.loss_size or mcfg.input_size // 2
 
     model = FeatureModel(mcfg, with_noc_head=True).to(device)

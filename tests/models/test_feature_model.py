@@ -232,3 +232,79 @@ def test_shipped_default_model():
     assert d.shape == (120, 160, m.dim)
     np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1, atol=1e-4)
     assert load_model("default", verbose=False).weights_hash == m.weights_hash
+
+
+# -- rgbn: RGB plus depth normals --------------------------------------------------------------
+
+TINY_RGBN = TINY.replace(inputs="rgbn")
+
+
+def _depth_and_camera(h=50, w=70, tilt=0.0):
+    from sufleca.types import Camera
+
+    cam = Camera(60.0, 60.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    u = np.arange(w, dtype=np.float32)[None, :].repeat(h, 0)
+    return (2.0 + tilt * (u - w / 2) / w).astype(np.float32), cam
+
+
+def test_rgbn_featurisation_reads_depth_and_rgb_does_not():
+    from sufleca.models.base import model_inputs
+
+    rgbn, rgb = _model(TINY_RGBN, noc=False).eval(), _model(TINY, noc=False).eval()
+    assert rgbn.inputs == "rgbn" and rgbn.config.in_channels == 6 and rgb.inputs == "rgb"
+    img = _image()
+    flat, cam = _depth_and_camera()
+    slanted, _ = _depth_and_camera(tilt=1.5)
+    pix = np.array([[10, 10], [35, 25], [60, 40]])
+    a = rgbn.featurize_points(img, pix, depth=flat, camera=cam)
+    b = rgbn.featurize_points(img, pix, depth=slanted, camera=cam)
+    assert np.abs(a - b).max() > 1e-3  # only the depth changed
+    np.testing.assert_array_equal(rgb.featurize_points(img, pix, depth=flat, camera=cam),
+                                  rgb.featurize_points(img, pix, depth=slanted, camera=cam))
+    np.testing.assert_array_equal(rgb.featurize_points(img, pix), rgb.featurize_points(img, pix, depth=flat, camera=cam))
+    x = model_inputs(rgbn, img, flat, cam)
+    assert x.shape == (1, 6, 64, 64)
+    torch.testing.assert_close(x[0, 3:].norm(dim=0), torch.ones(64, 64), atol=1e-4, rtol=0)  # unit normals
+    assert float(x[0, 5].mean()) < -0.99  # a fronto-parallel plane faces the camera: n = (0, 0, -1)
+    # a crop sees the same normals as the whole image there (cropped depth and camera)
+    mask = np.zeros((50, 70), bool)
+    mask[10:40, 20:50] = True
+    c = rgbn.featurize_points(img, pix[1:2], crop_mask=mask, depth=slanted, camera=cam)
+    assert c.shape == (1, 8) and np.isfinite(c).all()
+    with pytest.raises(InputError, match="reads depth"):
+        rgbn.featurize_points(img, pix)
+    with pytest.raises(InputError, match="reads depth"):
+        rgbn.feature_maps(np.stack([img, img]))
+    with pytest.raises(InputError, match="2 images"):
+        rgbn.feature_maps(np.stack([img, img]), [flat], [cam])
+
+
+def test_rgbn_config_validation_and_round_trip(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="inputs"):
+        FeatureModelConfig(inputs="rgbd")
+    with pytest.raises(ConfigError, match="small CNN"):
+        FeatureModelConfig(encoder="dune_vits14_448", input_size=448, inputs="rgbn")
+    m = _model(TINY_RGBN)
+    path = tmp_path / "rgbn.pt"
+    h = save_model(m, path)
+    loaded = load_model(path)
+    assert loaded.inputs == "rgbn" and loaded.weights_hash == h
+    assert "inputs rgbn" in capsys.readouterr().err
+    img = _image()
+    depth, cam = _depth_and_camera(tilt=0.7)
+    m.eval()
+    np.testing.assert_array_equal(m.featurize(img, depth, cam), loaded.featurize(img, depth, cam))
+    with pytest.raises(InputError, match=r"expected \(B,6,H,W\)"):
+        m(torch.rand(1, 3, 64, 64))
+    # an rgb file (no "inputs" in its config, as files written before rgbn existed) loads as rgb
+    blob = read_model_file(default_model_path())
+    assert "inputs" not in blob["config"] or blob["config"]["inputs"] == "rgb"
+    assert load_model(verbose=False).inputs == "rgb"
+
+
+def test_retrieval_refuses_an_rgbn_model():
+    from sufleca.retrieval.index import IndexConfig, describe_crops
+
+    m = _model(TINY_RGBN, noc=False).eval()
+    with pytest.raises(InputError, match="retrieval reads RGB only"):
+        describe_crops(m, np.stack([_image(64, 64)]), [np.ones((64, 64), bool)], IndexConfig())

@@ -79,7 +79,7 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
     shape: ``(category, shape seed)`` to render that object (with a random palette, drawn from
     ``rng``) instead of drawing the category and seed from ``rng`` and the split.
     renderer: a ``render.Renderer`` of ``cfg.size`` x ``cfg.size``. Fields: rgb (S,S,3) uint8;
-    noc (S,S,3) float32, NaN off the object and under occluders; masks / instance_gt (S,S) int32
+    depth (S,S) float32 metres (0 = background and occluders); noc (S,S,3) float32, NaN off the object and under occluders; masks / instance_gt (S,S) int32
     (1 = the object, visible and not occluded); camera, T_cam_from_cad (9D, with the random
     scale), mesh; objects: one entry with instance_id 1, category, symmetry.
     """
@@ -121,6 +121,7 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
         if int(mask.sum()) >= cfg.min_object_pixels:
             break
     rgb = out.rgb.copy()
+    depth = out.depth.copy()
     noc = noc_from_points(out.points_cad, mesh)
     noc[~mask] = np.nan
     if rng.uniform() < cfg.occluder_probability:
@@ -132,9 +133,10 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
             x0, y0 = max(0, cx - w // 2), max(0, cy - h // 2)
             rgb[y0:y0 + h, x0:x0 + w] = _hsv_rgb(rng.uniform(), rng.uniform(0, 1), rng.uniform(0.05, 1)).astype(np.uint8)
             noc[y0:y0 + h, x0:x0 + w] = np.nan
+            depth[y0:y0 + h, x0:x0 + w] = 0.0  # the occluder's own depth is unknown: a hole
     visible = mask & np.isfinite(noc).all(-1)
     inst = visible.astype(np.int32)
-    return types.SimpleNamespace(rgb=rgb, noc=noc, masks=inst, instance_gt=inst, camera=camera,
+    return types.SimpleNamespace(rgb=rgb, depth=depth, noc=noc, masks=inst, instance_gt=inst, camera=camera,
                                  T_cam_from_cad=T_cam_from_cad, mesh=mesh,
                                  objects=[types.SimpleNamespace(instance_id=1, category=category,
                                                                 symmetry=obj.symmetry)])

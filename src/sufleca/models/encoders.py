@@ -39,7 +39,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class _Normalise(nn.Module):
-    """(B,3,H,W) in [0,1] -> ImageNet-normalised; the constants are buffers (not saved)."""
+    """(B,C,H,W) with RGB in [0,1] as channels 0-2 -> those ImageNet-normalised, any further
+    channels (normals in [-1, 1]) unchanged; the constants are buffers (not saved)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -47,7 +48,8 @@ class _Normalise(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
+        rgb = (x[:, :3] - self.mean) / self.std
+        return rgb if x.shape[1] == 3 else torch.cat([rgb, x[:, 3:]], dim=1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,14 +428,14 @@ class SmallCNNEncoder(nn.Module):
     """
 
     def __init__(self, channels: tuple[int, int, int, int] = (32, 64, 128, 192),
-                 blocks: tuple[int, int, int, int] = (1, 2, 2, 1), norm: str = "group"):
+                 blocks: tuple[int, int, int, int] = (1, 2, 2, 1), norm: str = "group", in_channels: int = 3):
         super().__init__()
         if len(channels) != 4 or len(blocks) != 4:
             raise InputError(f"SmallCNNEncoder: need 4 stages, got channels={channels} blocks={blocks}")
         self.norm_in = _Normalise()
         c0 = channels[0]
         self.stem = nn.Sequential(
-            nn.Conv2d(3, c0 // 2, 3, stride=2, padding=1, bias=False), norm_layer(norm, c0 // 2), nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, c0 // 2, 3, stride=2, padding=1, bias=False), norm_layer(norm, c0 // 2), nn.ReLU(inplace=True),
             nn.Conv2d(c0 // 2, c0, 3, stride=2, padding=1, bias=False), norm_layer(norm, c0), nn.ReLU(inplace=True))
         stages = []
         cin = c0
@@ -447,7 +449,7 @@ class SmallCNNEncoder(nn.Module):
         self.stride = 4
 
     def forward(self, images: torch.Tensor) -> dict[str, Any]:
-        """images: (B,3,H,W) in [0,1], H and W multiples of 32.
+        """images: (B,C,H,W), RGB in [0,1] first (C = ``in_channels``), H and W multiples of 32.
 
         Returns {"taps": [(B,c1,H/4,W/4), (B,c2,H/8,W/8), (B,c3,H/16,W/16), (B,c4,H/32,W/32)],
         "last": the stride-32 tap}.

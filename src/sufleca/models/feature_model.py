@@ -33,7 +33,7 @@ from torch import nn
 from ..config import ConfigBase, _check
 from ..errors import InputError
 from ..io import load_torch_file, save_torch_atomic
-from .base import DenseFeaturizer, images_to_tensor
+from .base import INPUTS, DenseFeaturizer, model_inputs
 from .dpt import DPTHead
 from .encoders import (
     NORMS,
@@ -63,7 +63,9 @@ class FeatureModelConfig(ConfigBase):
     (ViT encoders; ``None`` leaves them as built, e.g. when a full model file follows); norm: the
     small CNN's and DPT head's normalisation, ``"group"`` (docs/method.md, Feature model) or ``"batch"`` (trains faster
     from scratch); noc_input: what the NOC head reads, the unit ``"descriptors"`` or the raw DPT
-    ``"features"`` before normalisation (an easier path for the gradient from scratch).
+    ``"features"`` before normalisation (an easier path for the gradient from scratch); inputs:
+    ``"rgb"`` (the colour image) or ``"rgbn"`` (colour plus the depth's camera-frame normals,
+    ``models.base.model_inputs``; small CNN only).
     """
 
     encoder: str = SMALL_CNN
@@ -78,6 +80,7 @@ class FeatureModelConfig(ConfigBase):
     encoder_weights: str | None = None
     norm: str = "group"
     noc_input: str = "descriptors"
+    inputs: str = "rgb"
 
     def __post_init__(self) -> None:
         n = type(self).__name__
@@ -90,6 +93,9 @@ class FeatureModelConfig(ConfigBase):
                "'batch' is for the small CNN (the ViT encoders keep their LayerNorms and a GroupNorm head)")
         _check(self.noc_input in ("descriptors", "features"), n, "noc_input", self.noc_input,
                "must be 'descriptors' or 'features'")
+        _check(self.inputs in INPUTS, n, "inputs", self.inputs, f"must be one of {INPUTS}")
+        _check(self.inputs == "rgb" or self.encoder == SMALL_CNN, n, "inputs", self.inputs,
+               "'rgbn' needs the small CNN (the ViT encoders take RGB only)")
         _check(self.hidden >= 8, n, "hidden", self.hidden, "must be >= 8")
         _check(self.noc_hidden >= 1, n, "noc_hidden", self.noc_hidden, "must be >= 1")
         mult = 32 if self.encoder == SMALL_CNN else VIT_SPECS[self.encoder].patch_size
@@ -97,6 +103,11 @@ class FeatureModelConfig(ConfigBase):
                f"must be a positive multiple of {mult} for encoder {self.encoder}")
         _check(len(self.cnn_channels) == 4 and len(self.cnn_blocks) == 4, n, "cnn_channels",
                self.cnn_channels, "cnn_channels and cnn_blocks need 4 stages each")
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels: 3 (RGB) or 6 (RGB + normals)."""
+        return 3 if self.inputs == "rgb" else 6
 
     @property
     def out_dim(self) -> int:
@@ -138,7 +149,7 @@ class FeatureModel(nn.Module, DenseFeaturizer):
         cfg = config or FeatureModelConfig()
         self.config = cfg
         if cfg.encoder == SMALL_CNN:
-            self.encoder: nn.Module = SmallCNNEncoder(cfg.cnn_channels, cfg.cnn_blocks, cfg.norm)
+            self.encoder: nn.Module = SmallCNNEncoder(cfg.cnn_channels, cfg.cnn_blocks, cfg.norm, cfg.in_channels)
             resample: tuple[float, ...] = (1, 1, 1, 1)
         else:
             self.encoder = ViTEncoder(VIT_SPECS[cfg.encoder])
@@ -149,6 +160,7 @@ class FeatureModel(nn.Module, DenseFeaturizer):
         self.noc_head = NOCHead(cfg.dim, cfg.n_bins, cfg.noc_hidden) if with_noc_head else None
         self.dim = cfg.out_dim
         self.input_size = cfg.input_size
+        self.inputs = cfg.inputs
         self._hash_key: tuple | None = None
         self._hash = ""
 
@@ -172,7 +184,8 @@ class FeatureModel(nn.Module, DenseFeaturizer):
 
     # -- computation ---------------------------------------------------------------------------
     def forward(self, images: torch.Tensor, with_noc: bool = True) -> dict[str, torch.Tensor]:
-        """images: (B,3,S,S) float32 RGB in [0,1], S = ``input_size`` (any multiple the encoder takes).
+        """images: (B,C,S,S) float32, RGB in [0,1] (then normals in [-1, 1] for ``rgbn``, C = 6),
+        S = ``input_size`` (any multiple the encoder takes).
 
         Returns:
             descriptors: (B, out_dim, S/4, S/4) float32, unit norm over channels (for a ViT the grid
@@ -181,8 +194,9 @@ class FeatureModel(nn.Module, DenseFeaturizer):
             noc_logits: (B, 3*n_bins, S/4, S/4) NOC bin logits, axis-major (x, y, z), computed from
                 the DPT descriptors; only with a NOC head and ``with_noc``.
         """
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise InputError(f"images: expected (B,3,H,W), got {tuple(images.shape)}")
+        c = self.config.in_channels
+        if images.ndim != 4 or images.shape[1] != c:
+            raise InputError(f"images: expected (B,{c},H,W) for inputs {self.inputs!r}, got {tuple(images.shape)}")
         enc = self.encoder(images)
         out = self.head(enc["taps"])
         desc = out["descriptors"]
@@ -195,10 +209,10 @@ class FeatureModel(nn.Module, DenseFeaturizer):
         result["descriptors"] = desc
         return result
 
-    def feature_maps(self, images: np.ndarray) -> torch.Tensor:
+    def feature_maps(self, images: np.ndarray, depths: Any = None, cameras: Any = None) -> torch.Tensor:
         """(B,H,W,3) or (H,W,3) uint8 -> (B, dim, S/4, S/4) float32 unit descriptors (whole image
-        resized to ``input_size``)."""
-        x = images_to_tensor(images, self.input_size, self.device)
+        resized to ``input_size``); depths / cameras as ``models.base.model_inputs`` (``rgbn``)."""
+        x = model_inputs(self, images, depths, cameras)
         was_training = self.training
         self.eval()
         try:
@@ -288,6 +302,6 @@ def load_model(spec: str | Path | None = None, device: str | torch.device = "cpu
     blob = read_model_file(path)
     model = model_from_blob(blob, str(path), with_noc_head=with_noc_head).to(device).eval()
     if verbose:
-        print(f"sufleca: loaded feature model {path} ({blob['config'].get('encoder')}, "
+        print(f"sufleca: loaded feature model {path} ({blob['config'].get('encoder')}, inputs {model.inputs}, "
               f"hash {model.weights_hash})", file=sys.stderr)
     return model

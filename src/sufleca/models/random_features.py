@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from typing import Any
 
 import numpy as np
 import torch
@@ -63,8 +64,9 @@ class RandomProjectionFeaturizer(DenseFeaturizer):
         return (f"RandomProjectionFeaturizer(input_size={self.input_size}, patch_size={self.patch_size}, "
                 f"dim={self.dim}, seed={self.seed}, use_position={self.use_position})")
 
-    def feature_maps(self, images: np.ndarray) -> torch.Tensor:
-        """(B,H,W,3) or (H,W,3) uint8 RGB -> (B, dim, input_size, input_size) float32, unit norm over dim."""
+    def feature_maps(self, images: np.ndarray, depths: Any = None, cameras: Any = None) -> torch.Tensor:
+        """(B,H,W,3) or (H,W,3) uint8 RGB -> (B, dim, input_size, input_size) float32, unit norm over dim
+        (depth is not read)."""
         x = images_to_tensor(images, self.input_size, self.device) - 0.5
         r = self.patch_size // 2
         with torch.no_grad():

@@ -135,6 +135,7 @@ class HeadFeaturizer(DenseFeaturizer):
         self.dim = head.config.out_dim
         self.input_size = base.input_size
         self.device = base.device
+        self.inputs = base.inputs
         self.head_hash = head.digest()
         self.head_path: str | None = None  # the file it was loaded from (recorded in indices)
         self.weights_hash = hashlib.sha256(f"{base.weights_hash}+{self.head_hash}".encode()).hexdigest()[:16]
@@ -142,9 +143,9 @@ class HeadFeaturizer(DenseFeaturizer):
     def __repr__(self) -> str:
         return f"HeadFeaturizer(base={type(self.base).__name__} {self.base.weights_hash[:12]}, head {self.head_hash})"
 
-    def feature_maps(self, images: np.ndarray) -> torch.Tensor:
+    def feature_maps(self, images: np.ndarray, depths: Any = None, cameras: Any = None) -> torch.Tensor:
         with torch.no_grad():
-            f = self.base.feature_maps(images)
+            f = self.base.feature_maps(images, depths, cameras)
             B, _, h, w = f.shape
             pos = None
             if self.head.config.position_freqs:  # each cell's own crop position

@@ -180,6 +180,14 @@ def index_key(weights_hash: str, input_size: int, dim: int, template_config: Tem
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def require_rgb(featurizer) -> None:
+    """Retrieval featurises RGB templates and queries only (a query need not come with depth):
+    an ``rgbn`` feature model is refused in one line."""
+    if getattr(featurizer, "inputs", "rgb") != "rgb":
+        raise InputError(f"retrieval: the feature model ({featurizer.weights_hash}) reads depth (inputs "
+                         f"{featurizer.inputs!r}); retrieval reads RGB only: use an rgb model (--model default)")
+
+
 def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], config: IndexConfig,
                    max_patches: int | None = None, positions: bool = False) -> list[tuple[np.ndarray, ...]]:
     """Featurise object crops and extract (patch descriptors (n,D) float32, pooled (D,) float32) each.
@@ -189,6 +197,7 @@ def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], c
     ``positions`` adds a third entry: the patches' centres (n,2) float32 (x, y) in crop units,
     in [-0.5, 0.5] (``head.patch_positions``).
     """
+    require_rgb(featurizer)
     cap = config.max_patches if max_patches is None else max_patches
     out: list[tuple[np.ndarray, ...]] = []
     for b0 in range(0, len(crops), config.batch_size):

@@ -27,7 +27,7 @@ import torch
 
 from ..config import ConfigBase
 from ..errors import ConfigError, InputError
-from .index import RetrievalIndex
+from .index import RetrievalIndex, require_rgb
 from .pooling import gem_pool, masked_patch_descriptors
 from .templates import object_crop
 
@@ -89,6 +89,7 @@ def describe_query(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, f
     ``StaleCacheError`` if ``featurizer`` is not the index's.
     """
     cfg = config or SearchConfig()
+    require_rgb(featurizer)
     index.check_featurizer(featurizer)
     tc, ic = index.template_config, index.index_config
     crop, crop_mask = object_crop(image, mask, featurizer.input_size, tc.crop_margin, tc.background)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from typing import Any
 
 import numpy as np
 import torch
@@ -89,8 +90,9 @@ class SilhouetteFeaturizer(DenseFeaturizer):
         bg = torch.tensor(self.background, dtype=torch.float32, device=self.device).view(1, 3, 1, 1)
         return ((x - bg).abs().amax(1, keepdim=True) > self.tolerance).float()
 
-    def feature_maps(self, images: np.ndarray) -> torch.Tensor:
-        """(B,H,W,3) or (H,W,3) uint8 RGB -> (B, dim, grid, grid) float32, unit norm over dim."""
+    def feature_maps(self, images: np.ndarray, depths: Any = None, cameras: Any = None) -> torch.Tensor:
+        """(B,H,W,3) or (H,W,3) uint8 RGB -> (B, dim, grid, grid) float32, unit norm over dim
+        (depth is not read)."""
         with torch.no_grad():
             fg = self.silhouette(images)
             chans = []
