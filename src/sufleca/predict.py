@@ -4,9 +4,10 @@ One task per frame: read the frame, align each detection's CAD to its mask, conv
 world (scan) frame, and write the frame's rows to ``OUT.parts/<scene>__<frame>.csv`` through a
 temporary file renamed into place. A rerun skips every frame whose part file exists, so a killed
 run loses at most the frames in flight; at the end the parts are merged, sorted by (scene, frame,
-instance), into ``OUT`` (again through a temporary file). Each worker process loads the model once
-and keeps its render pools, which live in one cache folder shared by the run. The rows do not
-depend on how many workers ran them.
+instance), into ``OUT`` (again through a temporary file). Each worker (a local process or a Ray
+actor, ``sufleca.parallel``) loads the model once and keeps its render pools, which live in one
+cache folder shared by the run (on a cluster: a shared filesystem). The rows do not depend on how
+many workers ran them, nor on what ran them.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import io
 import math
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -109,15 +109,21 @@ def _run_frame(root: str, depth: str, cad_root: str | None, index: int, parts: s
     return part_name(ref.scene, ref.frame)
 
 
+def _frame_task(item: tuple[str, str, str | None, int, str]) -> str:
+    return _run_frame(*item)
+
+
 def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers: int = 1,
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
-            cad_root: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+            cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 
     scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
-    without merging: a partial run, finished by a later call). Returns counts: frames done before,
-    done now, rows written. See the module docstring for resume and atomicity.
+    without merging: a partial run, finished by a later call); workers: local processes, or with
+    ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``).
+    Returns counts: frames done before, done now, rows written. See the module docstring for
+    resume and atomicity.
     """
     from tqdm import tqdm
 
@@ -145,19 +151,20 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     args = (str(root), depth, None if cad_root is None else str(cad_root))
     bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
     try:
-        if workers == 1:
+        if workers == 1 and ray is None:
             _init_worker(model, device, cache, config, one_thread=False)
             _worker["data"], _worker["data_key"] = data, args
             for i in todo:
                 _run_frame(*args, i, str(parts))
                 bar.update(1)
         elif todo:
-            import multiprocessing as mp
+            from .parallel import run_tasks
 
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                     initargs=(model, device, cache, config)) as ex:
-                for _ in ex.map(_run_frame, *zip(*[(*args, i, str(parts)) for i in todo])):
-                    bar.update(1)
+            for _, _, err in run_tasks(_frame_task, [(*args, i, str(parts)) for i in todo], _init_worker,
+                                       (model, device, cache, config), workers, ray):
+                if err is not None:
+                    raise InputError(err)
+                bar.update(1)
     finally:
         bar.close()
     finished = all((parts / part_name(r.scene, r.frame)).exists() for _, r in refs)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
+from ..parallel import add_ray_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--up-axis", default="+y", help="up axis of the meshes (default +y)")
     b.add_argument("--skip-invalid", action="store_true", help="record unreadable meshes and go on")
     b.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    b.add_argument("--workers", type=int, default=1, help="parallel processes, one task per CAD (default 1); "
+                   "with --ray, Ray actors")
+    add_ray_argument(b)
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=run_build)
     t = isub.add_parser("train-head", help="train a retrieval head on procedural CADs",
@@ -71,8 +75,11 @@ def run_build(args: argparse.Namespace) -> int:
     tcfg, icfg = TemplateConfig.from_dict(t_over), IndexConfig.from_dict(i_over)
     sources = discover_cads(args.mesh_dirs, args.categories, up_axis=args.up_axis)
     model = retrieval_featurizer(load_featurizer(args.model, device=args.device), args.head)
+    if args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
     index = build_index(sources, model, tcfg, icfg, out=args.out, progress=not args.no_progress,
-                        skip_invalid=args.skip_invalid)
+                        skip_invalid=args.skip_invalid, workers=args.workers, ray=args.ray,
+                        featurizer_spec=(args.model, args.head, args.device))
     cats = [c for c in index.categories if c is not None]
     print(f"indexed {index.n_cads} CADs ({index.n_templates} templates, {len(cats)} categories"
           f"{': ' + ', '.join(cats) if cats else ''}) in {index.meta['build_seconds']:.1f} s "

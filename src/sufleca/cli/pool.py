@@ -3,15 +3,15 @@
 Writes one pool per CAD into DIR, named as ``PoolCache`` names them (``<mesh_hash>-<key>.npz``, so
 DIR can serve directly as an ``Aligner``'s pool cache), and ``index.json``: mesh path -> pool
 file, key, views and timings (updated, not replaced, when DIR already has one). ``--workers N``
-builds in N spawned processes, each with its own GL context and featuriser.
+builds in N spawned processes, each with its own GL context and featuriser; ``--ray [ADDRESS]``
+sends the same one-task-per-CAD work to N Ray actors (``sufleca.parallel``). The files do not
+depend on which ran them.
 """
 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import json
-import multiprocessing
 import os
 import sys
 import tempfile
@@ -19,7 +19,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError, SuflecaError
+from ..errors import InputError
+from ..parallel import add_ray_argument
 
 INDEX_VERSION = 1
 
@@ -38,18 +39,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", required=True, help="output folder for the pool files and index.json")
     b.add_argument("--model", default=None, help="feature model name or path ('random' for the training-free "
                                                  "baseline; default: the shipped model)")
-    b.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    b.add_argument("--workers", type=int, default=1, help="parallel processes (default 1); with --ray, Ray actors")
+    add_ray_argument(b)
     b.add_argument("--up-axis", default="+y", help="the meshes' up axis (default +y)")
     b.add_argument("--device", default="cpu", help="torch device of the feature model (default cpu)")
     b.set_defaults(func=run_build)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
-def _init_worker(model: str | None, device: str) -> None:
+def _init_worker(model: str | None, device: str, one_thread: bool = True) -> None:
     from ..models.registry import load_featurizer
 
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if one_thread:  # a worker among several: one torch thread each, or they fight over the cores
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        import torch
+
+        torch.set_num_threads(1)
     _WORKER["featurizer"] = load_featurizer(model, device=device)
+
+
+def _build_task(item: tuple[str, str, str]) -> dict[str, Any]:
+    return _build_one(*item)
 
 
 def _build_one(mesh_path: str, up_axis: str, out_dir: str) -> dict[str, Any]:
@@ -94,6 +104,7 @@ def run_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..models.registry import load_featurizer
+    from ..parallel import run_tasks
     from ..render.mesh import UP_AXES
 
     if args.workers < 1:
@@ -108,32 +119,20 @@ def run_build(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     entries: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
+    load_featurizer(args.model, device=args.device)  # fail fast, here, on a bad --model or --device
+    local = args.workers == 1 and args.ray is None
     bar = tqdm(total=len(meshes), desc="pool build", unit="cad", file=sys.stderr)
-    if args.workers == 1:
-        _WORKER["featurizer"] = load_featurizer(args.model, device=args.device)
-        try:
-            for m in meshes:
-                try:
-                    entries[m] = _build_one(m, args.up_axis, str(out))
-                except SuflecaError as exc:
-                    errors[m] = str(exc)
-                bar.update(1)
-        finally:
-            _WORKER.clear()
-    else:
-        load_featurizer(args.model, device=args.device)  # fail fast, here, on a bad --model
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx,
-                                                    initializer=_init_worker,
-                                                    initargs=(args.model, args.device)) as ex:
-            futures = {ex.submit(_build_one, m, args.up_axis, str(out)): m for m in meshes}
-            for fut in concurrent.futures.as_completed(futures):
-                m = futures[fut]
-                try:
-                    entries[m] = fut.result()
-                except SuflecaError as exc:
-                    errors[m] = str(exc)
-                bar.update(1)
+    try:
+        for (m, _, _), entry, err in run_tasks(_build_task, [(m, args.up_axis, str(out)) for m in meshes],
+                                               _init_worker, (args.model, args.device, not local),
+                                               args.workers, args.ray):
+            if err is None:
+                entries[m] = entry
+            else:
+                errors[m] = err
+            bar.update(1)
+    finally:
+        _WORKER.clear()
     bar.close()
     index_path = _write_index(out, entries)
     rows = [(Path(m).name, str(e["n_faces"]), str(e["n_views"]), str(min(e["n_match"])), f"{e['build_s']:.2f}",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..parallel import add_ray_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("predict", help="align every detection of a ScanNet25k-layout dataset (resumable)",
@@ -16,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth", choices=("true", "finetuned"), default="finetuned",
                    help="depth folder: true_depth or finetuned_depth (default finetuned, as the authors)")
     p.add_argument("--cads", default=None, help="ShapeNet-layout CAD folder (default DATA/cads)")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1); with --ray, Ray actors")
+    add_ray_argument(p)
     p.add_argument("--scenes", nargs="+", default=None, help="only these scenes")
     p.add_argument("--limit", type=int, default=None, help="only the next N frames still to do (a partial run)")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
@@ -38,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         from ..config import AlignerConfig
 
         AlignerConfig.from_dict(config)  # unknown keys refused here, in one line, before any work
-    info = predict(args.data, args.out, depth=args.depth, workers=args.workers, scenes=args.scenes,
+    info = predict(args.data, args.out, depth=args.depth, workers=args.workers, ray=args.ray, scenes=args.scenes,
                    limit=args.limit, model=args.model, device=args.device, pool_cache=args.pool_cache,
                    config=config, cad_root=args.cads, progress=not args.no_progress)
     if info["finished"]:

@@ -32,7 +32,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -540,9 +540,69 @@ class _PatchSink:
         return np.concatenate(self._chunks) if self._chunks else np.zeros((0, self.dim), np.float16)
 
 
+# per worker process / Ray actor of a parallel build: its featuriser, renderer and configs
+_BUILD_WORKER: dict[str, Any] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class CadDescription:
+    """What indexing one CAD yields: its mesh hash and, per kept template view, the view index,
+    the patch descriptors (n,D) float16 and the pooled descriptor (D,) float32; or ``skip`` (why
+    the CAD is not indexed)."""
+
+    mesh_hash: str = ""
+    views: tuple[int, ...] = ()
+    patches: tuple[np.ndarray, ...] = ()
+    pooled: tuple[np.ndarray, ...] = ()
+    skip: str | None = None
+
+
+def describe_cad(src: CadSource, featurizer, renderer, tcfg: TemplateConfig, icfg: IndexConfig,
+                 skip_invalid: bool) -> CadDescription:
+    """Render and featurise one CAD's templates (``render_templates`` + ``describe_crops``)."""
+    try:
+        mesh = src.mesh if src.mesh is not None else load_mesh(src.path, up_axis=src.up_axis)
+    except InputError as exc:
+        if not skip_invalid:
+            raise
+        return CadDescription(skip=str(exc))
+    tset = render_templates(mesh, renderer, tcfg, int(featurizer.input_size))
+    described = describe_crops(featurizer, tset.crops, tset.masks, icfg)
+    keep = [(int(v), d, g) for v, (d, g) in zip(tset.views, described) if d.shape[0] > 0]
+    if not keep:
+        return CadDescription(skip="no template view shows the object")
+    return CadDescription(mesh_hash(mesh), tuple(k[0] for k in keep),
+                          tuple(np.ascontiguousarray(k[1], dtype=np.float16) for k in keep),
+                          tuple(np.asarray(k[2], dtype=np.float32) for k in keep))
+
+
+def _init_build_worker(model: str | None, head: str | None, device: str, tcfg: dict[str, Any],
+                       icfg: dict[str, Any]) -> None:
+    """Load the featuriser (``models.registry.load_featurizer`` + ``head.retrieval_featurizer``) and
+    a renderer once per worker of a parallel build; one torch thread each."""
+    import torch
+
+    from ..models.registry import load_featurizer
+    from ..render.renderer import Renderer
+    from .head import retrieval_featurizer
+
+    torch.set_num_threads(1)
+    feat = retrieval_featurizer(load_featurizer(model, device=device), head)
+    t = TemplateConfig.from_dict(tcfg)
+    side = round(t.render_scale * int(feat.input_size))
+    _BUILD_WORKER.update(featurizer=feat, renderer=Renderer(side, side), tcfg=t, icfg=IndexConfig.from_dict(icfg))
+
+
+def _build_task(item: tuple[int, CadSource, bool]) -> tuple[int, CadDescription]:
+    i, src, skip_invalid = item
+    w = _BUILD_WORKER
+    return i, describe_cad(src, w["featurizer"], w["renderer"], w["tcfg"], w["icfg"], skip_invalid)
+
+
 def build_index(sources: Iterable[CadSource], featurizer, template_config: TemplateConfig | None = None,
                 index_config: IndexConfig | None = None, renderer=None, out: str | os.PathLike | None = None,
-                progress: bool = True, skip_invalid: bool = False) -> RetrievalIndex:
+                progress: bool = True, skip_invalid: bool = False, workers: int = 1, ray: str | None = None,
+                featurizer_spec: tuple[str | None, str | None, str] | None = None) -> RetrievalIndex:
     """Render, featurise and index every CAD of ``sources``.
 
     featurizer: any ``DenseFeaturizer``. renderer: a ``Renderer`` of side
@@ -551,12 +611,20 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
     returned memory-mapped); without, it stays in memory (``save`` it later). ``skip_invalid``
     records CADs whose mesh cannot be loaded in ``index.skipped`` instead of raising; a CAD none of
     whose template renders shows the object is always skipped (and recorded).
+
+    workers > 1 or ray (``sufleca.parallel``): one task per CAD in worker processes or Ray actors,
+    each loading the featuriser named by ``featurizer_spec`` = (model, head, device) (it must be
+    what ``featurizer`` is; required then); the results are added in ``sources`` order, so the
+    index is the same as one process builds. Meshes travel to the workers by path.
     """
     tcfg = template_config or TemplateConfig()
     icfg = index_config or IndexConfig()
     size = int(featurizer.input_size)
     dim = int(featurizer.dim)
-    if renderer is None:
+    parallel = workers > 1 or ray is not None
+    if parallel and featurizer_spec is None:
+        raise InputError("build_index: workers > 1 or ray need featurizer_spec (model, head, device)")
+    if renderer is None and not parallel:
         from ..render.renderer import Renderer
         side = round(tcfg.render_scale * size)
         renderer = Renderer(side, side)
@@ -565,6 +633,7 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
         raise InputError(f"cad_id {dup!r} appears more than once")
+    require_rgb(featurizer)
     tmp = _temp_sibling(Path(out)) if out is not None else None
     t0 = time.perf_counter()
     sink = None
@@ -573,33 +642,50 @@ def build_index(sources: Iterable[CadSource], featurizer, template_config: Templ
         cads: list[CadRecord] = []
         skipped: list[dict[str, str]] = []
         pooled, t_cad, t_view, p_start, p_count = [], [], [], [], []
-        it: Iterator[CadSource] = iter(src_list)
+        bar = None
         if progress:
             from tqdm import tqdm
-            it = tqdm(src_list, desc="index", unit="cad")
-        for src in it:
-            try:
-                mesh = src.mesh if src.mesh is not None else load_mesh(src.path, up_axis=src.up_axis)
-            except InputError as exc:
-                if not skip_invalid:
-                    raise
-                skipped.append({"cad_id": src.cad_id, "reason": str(exc)})
-                continue
-            tset = render_templates(mesh, renderer, tcfg, size)
-            described = describe_crops(featurizer, tset.crops, tset.masks, icfg)
-            keep = [(v, d, g) for v, (d, g) in zip(tset.views, described) if d.shape[0] > 0]
-            if not keep:
-                skipped.append({"cad_id": src.cad_id, "reason": "no template view shows the object"})
-                continue
+            bar = tqdm(total=len(src_list), desc="index", unit="cad")
+
+        def add(src: CadSource, d: CadDescription) -> None:
+            if d.skip is not None:
+                skipped.append({"cad_id": src.cad_id, "reason": d.skip})
+                return
             row = len(cads)
-            for v, d, g in keep:
-                p_start.append(sink.add(d))
-                p_count.append(d.shape[0])
+            for v, pt, g in zip(d.views, d.patches, d.pooled):
+                p_start.append(sink.add(pt))
+                p_count.append(pt.shape[0])
                 pooled.append(g)
                 t_cad.append(row)
-                t_view.append(int(v))
+                t_view.append(v)
             cads.append(CadRecord(cad_id=src.cad_id, mesh_path=str(Path(src.path).resolve()) if src.path else None,
-                                  category=src.category, mesh_hash=mesh_hash(mesh), n_templates=len(keep)))
+                                  category=src.category, mesh_hash=d.mesh_hash, n_templates=len(d.views)))
+
+        if not parallel:
+            for src in src_list:
+                add(src, describe_cad(src, featurizer, renderer, tcfg, icfg, skip_invalid))
+                if bar is not None:
+                    bar.update(1)
+        else:
+            from ..parallel import run_tasks
+
+            model, head, device = featurizer_spec
+            items = [(i, dataclasses.replace(s, mesh=None) if s.path else s, skip_invalid)
+                     for i, s in enumerate(src_list)]
+            waiting: dict[int, CadDescription] = {}
+            nxt = 0
+            for _, res, err in run_tasks(_build_task, items, _init_build_worker,
+                                         (model, head, device, tcfg.to_dict(), icfg.to_dict()), workers, ray):
+                if err is not None:
+                    raise InputError(err)
+                waiting[res[0]] = res[1]
+                while nxt in waiting:  # add in source order: the same index whatever ran it
+                    add(src_list[nxt], waiting.pop(nxt))
+                    nxt += 1
+                if bar is not None:
+                    bar.update(1)
+        if bar is not None:
+            bar.close()
         patches = sink.close()
         if not cads:
             raise InputError("retrieval index: no CAD could be indexed"

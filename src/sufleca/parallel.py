@@ -1,0 +1,134 @@
+"""One way to run independent per-item tasks: in this process, in local worker processes, or on Ray.
+
+``run_tasks(task, items, init, init_args, workers, ray)`` calls ``init(*init_args)`` once per worker
+(load the model, open a GL context) and then ``task(item)`` for every item, yielding
+``(item, result, error)`` as tasks finish (in completion order; callers that need an order sort).
+A ``SuflecaError`` raised by a task is caught in the worker and comes back as ``error`` (its
+one-line message) so that one bad item does not stop the others; anything else propagates.
+
+- ``workers == 1`` and no Ray: in this process, in item order.
+- ``workers > 1``: ``workers`` spawned processes (``concurrent.futures.ProcessPoolExecutor``).
+- ``ray`` given (``""`` = start a local Ray instance, else a cluster address such as
+  ``ray://head:10001`` or ``auto``): ``workers`` Ray actors, each running ``init`` once; tasks are
+  handed to whichever actor is free (``ray.util.ActorPool``). Ray is an optional dependency
+  (``pip install sufleca[cluster]``); without it the error says so in one line.
+
+``task`` and ``init`` must be module-level functions (they are pickled by reference) and items and
+results must pickle. The results never depend on which of the three ran them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
+
+from .errors import InputError, SuflecaError
+
+
+def add_ray_argument(p: argparse.ArgumentParser) -> None:
+    """The ``--ray [ADDRESS]`` option of the commands that run per-item tasks (no address: a local
+    Ray instance; the value reaches ``run_tasks(ray=...)``, ``None`` when the option is absent)."""
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the tasks on Ray: a cluster address (e.g. ray://head:10001 or auto), or none "
+                        "for a local instance with --workers CPUs (needs pip install 'sufleca[cluster]')")
+
+
+def _guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, str | None]:
+    try:
+        return task(item), None
+    except SuflecaError as exc:
+        return None, str(exc)
+
+
+def _call_guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, Any, str | None]:
+    res, err = _guarded(task, item)
+    return item, res, err
+
+
+def ray_module() -> Any:
+    """The ``ray`` module, or ``InputError`` in one line when it is not installed."""
+    try:
+        import ray
+    except ImportError:
+        raise InputError("--ray: Ray is not installed (pip install 'sufleca[cluster]' or pip install ray)") from None
+    return ray
+
+
+def start_ray(address: str, workers: int) -> Any:
+    """Connect to the Ray cluster at ``address`` or, for ``""``, start a local instance with
+    ``workers`` CPUs (no dashboard); reuses a connection already made. Returns the ``ray`` module."""
+    ray = ray_module()
+    if ray.is_initialized():
+        return ray
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                              "configure_logging": False}
+    try:
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=workers, **kwargs)
+    except Exception as exc:  # noqa: BLE001 (Ray raises ConnectionError, RuntimeError, ValueError, ...)
+        where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"--ray: cannot start {where}: {msg}") from None
+    return ray
+
+
+class _RayWorker:
+    """The body of one Ray actor: ``init`` once at creation, then tasks."""
+
+    def __init__(self, init: Callable[..., None] | None, init_args: Sequence[Any]) -> None:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        if init is not None:
+            init(*init_args)
+
+    def run(self, task: Callable[[Any], Any], item: Any) -> tuple[Any, Any, str | None]:
+        return _call_guarded(task, item)
+
+
+def run_tasks(task: Callable[[Any], Any], items: Iterable[Any], init: Callable[..., None] | None = None,
+              init_args: Sequence[Any] = (), workers: int = 1,
+              ray: str | None = None) -> Iterator[tuple[Any, Any, str | None]]:
+    """Run ``task`` on every item (see the module docstring); yields ``(item, result, error)``."""
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    items = list(items)
+    if ray is not None:
+        yield from _run_ray(task, items, init, init_args, workers, ray)
+    elif workers == 1:
+        if init is not None:
+            init(*init_args)
+        for item in items:
+            yield _call_guarded(task, item)
+    elif items:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=ctx,
+                                                    initializer=init, initargs=tuple(init_args)) as ex:
+            futures = [ex.submit(_call_guarded, task, item) for item in items]
+            try:
+                for fut in concurrent.futures.as_completed(futures):
+                    yield fut.result()
+            finally:  # the caller stopped early (an error): do not run what has not started
+                for fut in futures:
+                    fut.cancel()
+
+
+def _run_ray(task: Callable[[Any], Any], items: list[Any], init: Callable[..., None] | None,
+             init_args: Sequence[Any], workers: int, address: str) -> Iterator[tuple[Any, Any, str | None]]:
+    if not items:
+        return
+    ray = start_ray(address, workers)
+    from ray.util import ActorPool
+
+    actor_cls = ray.remote(num_cpus=1)(_RayWorker)
+    actors = [actor_cls.remote(init, tuple(init_args)) for _ in range(min(workers, len(items)))]
+    try:
+        pool = ActorPool(actors)
+        yield from pool.map_unordered(lambda actor, item: actor.run.remote(task, item), items)
+    finally:
+        for a in actors:
+            ray.kill(a)

@@ -1,0 +1,141 @@
+"""sufleca.parallel and the commands that use it: one process, local workers and a local Ray
+instance give the same pools, index and predictions."""
+
+import csv
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from sufleca.errors import InputError
+from sufleca.models.registry import resolve_device
+from sufleca.parallel import run_tasks, start_ray
+
+
+def test_run_tasks_in_process_and_in_workers_agree_and_catch_one_line_errors():
+    items = ["cpu", "banana", "cpu:0"]
+    seq = list(run_tasks(resolve_device, items))
+    assert [i for i, _, _ in seq] == items  # in process: item order
+    assert str(seq[0][1]) == "cpu" and seq[0][2] is None
+    assert seq[1][1] is None and "banana" in seq[1][2] and "\n" not in seq[1][2]
+    two = sorted(run_tasks(resolve_device, items, workers=2), key=lambda r: items.index(r[0]))
+    assert [(i, str(r), e) for i, r, e in two] == [(i, str(r), e) for i, r, e in seq]
+    assert list(run_tasks(resolve_device, [], workers=2)) == []
+    with pytest.raises(InputError, match="--workers must be >= 1"):
+        list(run_tasks(resolve_device, items, workers=0))
+
+
+def test_ray_missing_is_one_line(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(InputError, match=r"Ray is not installed \(pip install 'sufleca\[cluster\]'"):
+        list(run_tasks(resolve_device, ["cpu"], ray=""))
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    try:
+        ray = start_ray("", 2)
+    except InputError as exc:
+        pytest.skip(f"a local Ray instance cannot start here: {exc}")
+    yield ray
+    ray.shutdown()
+
+
+def _meshes(root):
+    root.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, ext in enumerate((".ply", ".obj", ".glb")):
+        b = trimesh.creation.box((0.4 + 0.15 * i, 0.5, 0.3 + 0.1 * i)).subdivide()
+        colours = np.random.default_rng(i).integers(0, 256, (len(b.vertices), 3), dtype=np.uint8)
+        b.visual.vertex_colors = np.c_[colours, np.full(len(colours), 255, np.uint8)]
+        p = root / ("chair" if i < 2 else "table") / f"cad{i}{ext}"
+        p.parent.mkdir(exist_ok=True)
+        b.export(p)
+        paths.append(p)
+    return paths
+
+
+@pytest.mark.slow
+def test_ray_runs_the_same_tasks(ray_local):
+    items = ["cpu", "banana", "cpu:0"]
+    got = sorted(run_tasks(resolve_device, items, workers=2, ray=""), key=lambda r: items.index(r[0]))
+    assert [(i, str(r), e) for i, r, e in got] == [(i, str(r), e) for i, r, e in run_tasks(resolve_device, items)]
+
+
+@pytest.mark.slow
+def test_pool_build_two_workers_and_ray_give_the_same_pools(ray_local, tmp_path, capsys):
+    import json
+
+    from sufleca.cli import main
+    from sufleca.pool import PoolKey, load_pool
+
+    paths = _meshes(tmp_path / "cads")
+    runs = {"one": [], "two": ["--workers", "2"], "ray": ["--workers", "2", "--ray"]}
+    pools = {}
+    for name, extra in runs.items():
+        out = tmp_path / name
+        assert main(["pool", "build", *map(str, paths), "--out", str(out), "--model", "random", *extra]) == 0
+        index = json.loads((out / "index.json").read_text())["pools"]
+        pools[name] = {m: load_pool(out / e["pool"], expected=PoolKey.from_dict(e["key"])) for m, e in index.items()}
+    capsys.readouterr()
+    assert set(pools["one"]) == {str(p.resolve()) for p in paths}
+    for name in ("two", "ray"):
+        assert set(pools[name]) == set(pools["one"])
+        for m, a in pools["one"].items():
+            b = pools[name][m]
+            assert a.key == b.key
+            for f in ("select_desc", "n_select", "match_xyz_cad", "match_desc", "n_match", "T_cam_from_cad"):
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{name} {m} {f}")
+
+
+@pytest.mark.slow
+def test_index_build_two_workers_and_ray_give_the_same_index(ray_local, tmp_path, capsys):
+    from sufleca.cli import main
+    from sufleca.retrieval import RetrievalIndex
+
+    _meshes(tmp_path / "cads")
+    (tmp_path / "cads" / "table" / "broken.ply").write_bytes(b"not a mesh")
+    runs = {"one": [], "two": ["--workers", "2"], "ray": ["--workers", "2", "--ray"]}
+    idx = {}
+    small = tmp_path / "small.yaml"
+    small.write_text("templates:\n  views_per_ring: [6]\n  distance_factors: [1.0]\n")
+    for name, extra in runs.items():
+        out = tmp_path / f"index_{name}"
+        assert main(["index", "build", str(tmp_path / "cads"), "--out", str(out), "--model", "random",
+                     "--head", "none", "--config", str(small), "--skip-invalid", "--no-progress", *extra]) == 0
+        idx[name] = RetrievalIndex.load(out)
+    assert "skipped table/broken" in capsys.readouterr().out
+    a = idx["one"]
+    assert a.n_cads == 3 and [s["cad_id"] for s in a.skipped] == ["table/broken"]
+    for name in ("two", "ray"):
+        b = idx[name]
+        assert [c.cad_id for c in b.cads] == [c.cad_id for c in a.cads]
+        assert [c.mesh_hash for c in b.cads] == [c.mesh_hash for c in a.cads]
+        assert b.skipped == a.skipped and b.meta["key"] == a.meta["key"]
+        for f in ("pooled", "template_cad", "template_view", "patch_start", "patch_count"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{name} {f}")
+        np.testing.assert_array_equal(np.asarray(a.patches), np.asarray(b.patches))
+
+
+@pytest.mark.slow
+def test_predict_on_ray_equals_one_worker(ray_local, tmp_path):
+    from sufleca.data.dataset import FrameDataset
+    from sufleca.data.scannet25k import export_scannet25k
+    from sufleca.data.synthetic import SceneConfig, make_dataset
+    from sufleca.predict import predict
+
+    make_dataset(tmp_path / "frames", "test", 2, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),
+                 progress=False)
+    export_scannet25k(FrameDataset(tmp_path / "frames"), tmp_path / "s25", progress=False)
+    pools = tmp_path / "pools"
+    one = predict(tmp_path / "s25", tmp_path / "one.csv", model="random", pool_cache=pools, progress=False)
+    on_ray = predict(tmp_path / "s25", tmp_path / "ray.csv", model="random", pool_cache=pools, workers=2, ray="",
+                     progress=False)
+    assert one["finished"] and on_ray["finished"] and on_ray["rows"] == one["rows"] > 0
+
+    def rows(p):
+        with open(p, newline="") as fh:
+            return list(csv.reader(fh))
+
+    assert rows(tmp_path / "ray.csv") == rows(tmp_path / "one.csv")
