@@ -15,6 +15,7 @@ robust fit's settings, and ``model`` picks the features.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -102,6 +103,39 @@ class _Instance:
     q_all: np.ndarray
     X_cam: np.ndarray
     timer: _Timer
+
+
+@dataclasses.dataclass
+class _Observed:
+    """One instance after lifting, sampling and featurisation (shared by candidate CADs): the
+    observation, descriptors (N,D) at the FPS-ordered points q_all (N,3), all lifted points X_cam
+    (M,3), the diagnostics so far and the timer."""
+
+    obs: Observation
+    desc: np.ndarray
+    q_all: np.ndarray
+    X_cam: np.ndarray
+    diag: dict[str, Any]
+    timer: _Timer
+
+    def copy(self) -> _Observed:
+        """The same observation with its own diagnostics and timer (one per candidate CAD)."""
+        t = _Timer()
+        t.ms, t._t0, t._start = dict(self.timer.ms), time.perf_counter(), self.timer._start
+        return dataclasses.replace(self, diag=dict(self.diag), timer=t)
+
+
+def candidate_score(result: AlignmentResult) -> float:
+    """How well an aligned candidate CAD explains its observation (higher is better; -inf when it did
+    not align): the render-and-compare total, else the point-agreement score, else the fit score."""
+    if not result.ok:
+        return -math.inf
+    ver = result.diagnostics.get("verification")
+    if isinstance(ver, dict) and ver.get("total") is not None:
+        return float(ver["total"])
+    if result.diagnostics.get("verify_score") is not None:
+        return float(result.diagnostics["verify_score"])
+    return float(result.fit_score) if result.fit_score is not None and math.isfinite(result.fit_score) else -math.inf
 
 
 class Aligner:
@@ -199,7 +233,36 @@ class Aligner:
         return AlignmentResult(status, timings_ms=timer.total(), config_hash=self.config_hash,
                                message=message, diagnostics=diag, **kw)
 
-    def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
+    def align_candidates(self, observation: Observation, cads: Sequence[CadLike]) -> tuple[list[AlignmentResult], int | None]:
+        """Align each of several candidate CADs to one instance and choose the one that explains it.
+
+        The candidates share the observation's lifting, sampling and featurisation (done once); each
+        gets its own pool, view selection, fit and verification. The choice is the ``ok`` result with
+        the highest verification total (render-and-compare score less its penalties; with
+        ``verify.mode`` "points", the point-agreement score; without verification, the fit score);
+        ties keep the earlier candidate. Returns the results (in ``cads`` order) and the chosen index
+        (None when no candidate aligned).
+        """
+        if not cads:
+            raise InputError("align_candidates: no candidate CAD")
+        obs = observation
+        vcfg = self.config.verify
+        if obs.up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright:
+            obs = dataclasses.replace(obs, up_cam=estimate_up(obs.depth, obs.camera))
+        seen = self._observe(obs, None)
+        results = [seen if isinstance(seen, AlignmentResult) else self._align_observed(seen.copy(), self._mesh(c))
+                   for c in cads]
+        best, best_key = None, -math.inf
+        for i, r in enumerate(results):
+            key = candidate_score(r)
+            if r.ok and key > best_key:
+                best, best_key = i, key
+        return results, best
+
+    def _observe(self, obs: Observation, fmap: Any) -> _Observed | AlignmentResult:
+        """Steps 1-3 of one instance: lift and clean the masked depth, FPS, descriptors at the sampled
+        pixels (from ``fmap`` when the whole image was featurised, else the instance's crop); or the
+        failure result when too few points remain."""
         cfg = self.config
         diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
         timer = _Timer()
@@ -212,19 +275,6 @@ class Aligner:
             timer.lap("featurize")
             return self._fail(lifted.status, f"{lifted.n_mask_pixels} mask pixels, {len(lifted.X_cam)} "
                               "valid points after cleaning", timer, diag)
-        # the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in millimetres)
-        ratio = observed_extent(lifted.X_cam) / mesh.largest_extent
-        diag["scale_ratio"] = float(ratio)
-        if not (cfg.ransac.min_scale / SCALE_SLACK <= ratio <= cfg.ransac.max_scale * SCALE_SLACK):
-            timer.lap("featurize")
-            return self._fail("scale_out_of_range", f"the observed object spans {observed_extent(lifted.X_cam):.3g} m "
-                              f"but the CAD {mesh.largest_extent:.3g} units: a scale near {ratio:.3g} is outside "
-                              f"[{cfg.ransac.min_scale:g}, {cfg.ransac.max_scale:g}]; is the CAD in other units "
-                              "(millimetres: scale it by 0.001)?", timer, diag)
-        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
-        timer.lap("featurize")
-        pool = self.pools.get(mesh)
-        diag["pool_ms"] = timer.exclude()
         # 3. FPS: the first n_select of the FPS order are themselves an FPS of that size
         order = fps(lifted.X_cam, cfg.sampling.n_target, seed=cfg.sampling.seed)
         q_all = lifted.X_cam[order]
@@ -238,16 +288,38 @@ class Aligner:
         else:
             desc = self.model.featurize_points(obs.image, pix, crop_mask=obs.mask,
                                                crop_margin=cfg.pool.crop_margin, depth=obs.depth, camera=obs.camera)
-        desc = np.ascontiguousarray(desc, dtype=np.float32)
         timer.lap("featurize")
+        return _Observed(obs, np.ascontiguousarray(desc, dtype=np.float32), q_all, lifted.X_cam, diag, timer)
+
+    def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
+        seen = self._observe(obs, fmap)
+        return seen if isinstance(seen, AlignmentResult) else self._align_observed(seen, mesh)
+
+    def _align_observed(self, seen: _Observed, mesh: Mesh) -> AlignmentResult:
+        """Steps 4-12 for one CAD: unit check, pool, render selection, fit(s) and verification."""
+        cfg = self.config
+        obs, diag, timer, X_cam = seen.obs, seen.diag, seen.timer, seen.X_cam
+        # the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in millimetres)
+        ratio = observed_extent(X_cam) / mesh.largest_extent
+        diag["scale_ratio"] = float(ratio)
+        if not (cfg.ransac.min_scale / SCALE_SLACK <= ratio <= cfg.ransac.max_scale * SCALE_SLACK):
+            return self._fail("scale_out_of_range", f"the observed object spans {observed_extent(X_cam):.3g} m "
+                              f"but the CAD {mesh.largest_extent:.3g} units: a scale near {ratio:.3g} is outside "
+                              f"[{cfg.ransac.min_scale:g}, {cfg.ransac.max_scale:g}]; is the CAD in other units "
+                              "(millimetres: scale it by 0.001)?", timer, diag)
+        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
+        timer.lap("featurize")
+        pool = self.pools.get(mesh)
+        diag["pool_ms"] = timer.exclude()
 
         # 4. render selection over the pool's views (and, with verify.n_views > 1, the runners-up)
+        desc = seen.desc
         n_sel = min(cfg.sampling.n_select, len(desc))
         views = [pool.view(v) for v in range(pool.n_views)]
         best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
         diag["view_scores"] = [float(x) for x in view_scores]
         timer.lap("render_select")
-        inst = _Instance(obs, mesh, pool, views, desc, q_all, lifted.X_cam, timer)
+        inst = _Instance(obs, mesh, pool, views, desc, seen.q_all, X_cam, timer)
         if not cfg.verify.active:
             return self._fit_view(inst, best, diag)
         # stable order: higher score first, ties by the lower index (the same V* as select_view)

@@ -8,6 +8,8 @@ import numpy as np
 
 from ..errors import InputError
 
+DEFAULT_VERIFY_TOP = 3  # chosen on the val split (bench/bench_retrieval_verified.py, docs/method.md)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("align", help="align one CAD to one instance in an RGB-D image",
@@ -26,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--category", default=None, help="category gate for retrieval with --index")
     p.add_argument("--head", default="auto", help="retrieval head with --index: auto (whatever the index was "
                    "built with), none, or a head file")
+    p.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="K",
+                   help=f"with --index: align the K best retrieved CADs and keep the one whose verified fit "
+                        f"explains the observation best (default {DEFAULT_VERIFY_TOP}; 1 = the top CAD only)")
     p.add_argument("--up-axis", default="+y", help="the CAD's up axis (default +y)")
     p.add_argument("--cad-scale", type=float, default=1.0,
                    help="multiply the CAD's coordinates by this to get metres (0.001 for a CAD in millimetres)")
@@ -95,34 +100,37 @@ def run(args: argparse.Namespace) -> int:
     from ..types import Observation
 
     model = load_featurizer(args.model, device=args.device)
-    retrieved = None
+    aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
+    observation = Observation(image, depth, mask, camera, up_cam=up_cam)
+    payload_extra: dict = {}
     if args.cad is None:
         if args.index is None:
             raise InputError("--cad: give a CAD mesh, or --index to retrieve one")
-        from ..retrieval import retrieve
         from ..retrieval.head import open_index
+        from ..retrieval.verified import align_retrieved
 
         index, r_model = open_index(args.index, model, args.head)
-        hits = retrieve(image, mask, index, r_model, category=args.category, top=5)
-        if not hits:
-            raise InputError(f"--index: no CAD in {args.index} matches (category {args.category!r})")
-        if hits[0].mesh_path is None:
-            raise InputError(f"--index: {args.index} holds no mesh file for its best CAD {hits[0].cad_id!r}")
-        retrieved = [{"cad_id": h.cad_id, "mesh_path": h.mesh_path, "score": float(h.score)} for h in hits]
-        cad_path = hits[0].mesh_path
+        cands, chosen = align_retrieved(aligner, observation, index, r_model, args.verify_top, args.category,
+                                        args.up_axis, args.cad_scale, not args.no_unit_check)
+        pick = cands[chosen if chosen is not None else 0]
+        result, mesh, cad_path = pick.result, pick.mesh, pick.hit.mesh_path
+        payload_extra["retrieval"] = [{"cad_id": c.hit.cad_id, "mesh_path": c.hit.mesh_path,
+                                       "score": float(c.hit.score)} for c in cands]
+        payload_extra["candidates"] = [c.to_dict() for c in cands]
+        for c in cands:
+            print(f"candidate {c.hit.rank} {c.hit.cad_id}: retrieval {c.hit.score:.3f}, {c.result.status}, "
+                  f"verification {'n/a' if c.score is None else f'{c.score:.3f}'}" + ("  <- chosen" if c.chosen else ""))
     else:
         cad_path = args.cad
-    mesh = load_mesh(cad_path, up_axis=args.up_axis)
-    if args.cad_scale != 1.0:
-        mesh = mesh.scaled(args.cad_scale)
-    if not args.no_unit_check:
-        check_cad_units(mesh, str(cad_path))
-    aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
-    result = aligner.align(Observation(image, depth, mask, camera, up_cam=up_cam), mesh)
+        mesh = load_mesh(cad_path, up_axis=args.up_axis)
+        if args.cad_scale != 1.0:
+            mesh = mesh.scaled(args.cad_scale)
+        if not args.no_unit_check:
+            check_cad_units(mesh, str(cad_path))
+        result = aligner.align(observation, mesh)
     payload = result.to_dict()
     payload.update({"cad": str(cad_path), "cad_scale": args.cad_scale, "image": str(args.image)})
-    if retrieved is not None:
-        payload["retrieval"] = retrieved
+    payload.update(payload_extra)
     written = write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
     print(summary_line(result))
     if result.ok:

@@ -1,0 +1,86 @@
+"""Retrieval decided by geometry (retrieval.verified, `sufleca align --index --verify-top K`): a case
+where the descriptor ranking puts a wrong CAD first and the verified fit picks the rendered one."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sufleca.data.procedural import make_object
+from sufleca.geometry.transforms import compose
+from sufleca.render.mesh import save_mesh
+from sufleca.render.renderer import Renderer
+from sufleca.render.views import look_at
+from sufleca.types import Camera, Transform9D
+
+TRUE, OTHERS = 11, (19, 17)  # cabinets: with the default model's own descriptors (--head none) s19 ranks first
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "sufleca", *map(str, args)], capture_output=True, text=True,
+                          check=False, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    d = tmp_path_factory.mktemp("verified")
+    lib = d / "lib" / "cabinet"
+    lib.mkdir(parents=True)
+    for seed in (TRUE, *OTHERS):
+        save_mesh(make_object("cabinet", seed).mesh, lib / f"s{seed}.ply")
+    mesh = make_object("cabinet", TRUE).mesh
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    eye = mesh.center + 2.4 * np.array([np.sin(2.2), 0.4, np.cos(2.2)])
+    T = compose(look_at(eye, mesh.center, np.array([0.0, 1.0, 0.0])), Transform9D.identity())
+    renderer = Renderer(640, 480)
+    out = renderer.render(cam, [(mesh, T)], background=(120, 110, 100))
+    renderer.release()
+    Image.fromarray(out.rgb).save(d / "rgb.png")
+    Image.fromarray(np.round(out.depth * 1000).astype(np.uint16)).save(d / "depth.png")
+    Image.fromarray((out.instance * 255).astype(np.uint8)).save(d / "mask.png")
+    (d / "K.json").write_text(json.dumps({"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}))
+    built = run_cli("index", "build", d / "lib", "--out", d / "index", "--head", "none", "--no-progress")
+    assert built.returncode == 0, built.stderr
+    return d
+
+
+def _align(d, out, *extra):
+    res = run_cli("align", "--image", d / "rgb.png", "--depth", d / "depth.png", "--mask", d / "mask.png",
+                  "--intrinsics", d / "K.json", "--pool-cache", d / "pools", "--out", out, *extra)
+    assert res.returncode == 0, res.stderr
+    return json.loads((out / "result.json").read_text()), res.stdout
+
+
+@pytest.mark.slow
+def test_verified_retrieval_picks_the_rendered_cad_over_the_descriptor_ranking(case, tmp_path):
+    data, stdout = _align(case, tmp_path / "k3", "--index", case / "index", "--head", "none", "--verify-top", "3")
+    cands = data["candidates"]
+    assert [c["rank"] for c in cands] == [1, 2, 3]
+    assert cands[0]["cad_id"] != f"cabinet/s{TRUE}"  # the constructed case: descriptors rank a wrong CAD first
+    assert {c["cad_id"] for c in cands} == {f"cabinet/s{s}" for s in (TRUE, *OTHERS)}
+    chosen = [c for c in cands if c["chosen"]]
+    assert len(chosen) == 1 and chosen[0]["cad_id"] == f"cabinet/s{TRUE}"
+    assert data["cad"] == chosen[0]["mesh_path"] and data["status"] == "ok"
+    for c in cands:  # every candidate with its retrieval and verification scores and pose
+        assert c["status"] == "ok" and isinstance(c["retrieval_score"], float)
+        assert isinstance(c["verification_score"], float) and len(c["T_cam_from_cad"]["t"]) == 3
+    assert chosen[0]["verification_score"] == max(c["verification_score"] for c in cands)
+    assert "<- chosen" in stdout
+
+
+@pytest.mark.slow
+def test_verify_top_1_is_retrieval_then_alignment_of_the_top_cad(case, tmp_path):
+    one, _ = _align(case, tmp_path / "k1", "--index", case / "index", "--head", "none", "--verify-top", "1")
+    assert len(one["candidates"]) == 1 and one["candidates"][0]["rank"] == 1
+    top_path = one["candidates"][0]["mesh_path"]
+    assert one["cad"] == top_path
+    direct, _ = _align(case, tmp_path / "direct", "--cad", top_path)
+    assert one["T_cam_from_cad"] == direct["T_cam_from_cad"] and one["status"] == direct["status"]
+    assert one["fit_score"] == direct["fit_score"]
+    bad = run_cli("align", "--image", case / "rgb.png", "--depth", case / "depth.png", "--mask", case / "mask.png",
+                  "--intrinsics", case / "K.json", "--index", case / "index", "--verify-top", "0",
+                  "--out", tmp_path / "bad")
+    assert bad.returncode == 2 and "--verify-top" in bad.stderr and "Traceback" not in bad.stderr
