@@ -489,17 +489,28 @@ def object_crop_set(n: int, seed: int, split: str, cfg: ObjectRenderConfig, inpu
     return cs
 
 
-def concat_crop_sets(a: CropSet, b: CropSet) -> CropSet:
-    """The crops of ``a`` then ``b`` (same side and context)."""
+def concat_crop_sets(a: CropSet, b: CropSet, consume: bool = False) -> CropSet:
+    """The crops of ``a`` then ``b`` (same side and context). With ``consume`` the tensors of ``a``
+    and ``b`` are released field by field as they are joined (both are left empty): the peak
+    memory is the two sets plus one joined field, not twice the two sets."""
     if a.rgb.shape[1:] != b.rgb.shape[1:] or a.context != b.context:
         raise InputError(f"crop sets differ: {tuple(a.rgb.shape[1:])} context {a.context} vs "
                          f"{tuple(b.rgb.shape[1:])} context {b.context}")
     if (a.normals is None) != (b.normals is None):
         raise InputError("crop sets differ: one has normals, the other not")
-    normals = None if a.normals is None else torch.cat([a.normals, b.normals])
-    return CropSet(torch.cat([a.rgb, b.rgb]), torch.cat([a.noc, b.noc]), torch.cat([a.inst, b.inst]),
-                   torch.cat([a.sym, b.sym]), torch.cat([a.target, b.target]), a.sources + b.sources, a.context,
-                   normals)
+    joined: dict[str, torch.Tensor | None] = {}
+    for name in ("rgb", "noc", "inst", "sym", "target", "normals"):
+        x, y = getattr(a, name), getattr(b, name)
+        joined[name] = None if x is None else torch.cat([x, y])
+        if consume:
+            del x, y
+            setattr(a, name, torch.empty(0))
+            setattr(b, name, torch.empty(0))
+    sources = a.sources + b.sources
+    if consume:
+        a.sources, b.sources = [], []
+    return CropSet(joined["rgb"], joined["noc"], joined["inst"], joined["sym"], joined["target"], sources,
+                   a.context, joined["normals"])
 
 
 def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size: int,
@@ -710,7 +721,8 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, out_dir: str | Pat
             objs = object_crop_set(cfg.object_renders, cfg.seed, "train", cfg.object_render, mcfg.input_size,
                                    cfg.crop_margin, train_context(cfg), cfg.min_object_pixels, cfg.data_workers,
                                    cache_dir, progress=show, with_normals=rgbn)
-            train_crops = concat_crop_sets(train_crops, objs)
+            train_crops = concat_crop_sets(train_crops, objs, consume=True)
+            del objs
     if val_crops is None and cfg.val_data:
         val_crops = crop_set_from_dataset(cfg.val_data, mcfg.input_size, cfg.crop_margin, 1.0,
                                           cfg.min_object_pixels, cfg.max_val_frames, cfg.data_workers,
