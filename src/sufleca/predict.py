@@ -50,18 +50,28 @@ def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[s
 def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
     """The CSV rows of one frame (``ScanNet25k``, its ``FrameRef``, an ``Aligner``): one per detection.
 
-    A detection whose mask is empty or whose CAD file is missing gets a row with status
-    ``no_mask`` / ``cad_missing`` (and empty pose columns); an alignment that fails gets its status.
+    A detection whose class is not one of the benchmark's nine gets ``other_category`` (the authors
+    drop those), one whose mask is empty or whose CAD file is missing ``no_mask`` / ``cad_missing``,
+    every detection of a frame the authors skip (``SkippedFrame``: no mask file, non-finite pose)
+    that frame's status; all with empty pose columns. A failed alignment gets its status.
     """
+    from .data.dataset import CATID_TO_CLASS
+    from .data.scannet25k import SkippedFrame
     from .geometry.transforms import compose, quat_from_matrix
 
-    frame = data.load(ref)
+    try:
+        frame = data.load(ref)
+    except SkippedFrame as skip:
+        return [[ref.scene, ref.frame, str(d.index), d.catid, d.model_id] + [""] * 10
+                + [repr(d.object_score), "", skip.status] for d in ref.detections]
     rows = []
     masks, cads, dets, fixed = [], [], [], {}
     for det in ref.detections:
         mask = frame.labels == det.index
         path = data.cad_path(det)
-        if not mask.any():
+        if det.catid not in CATID_TO_CLASS:
+            fixed[det.index] = "other_category"
+        elif not mask.any():
             fixed[det.index] = "no_mask"
         elif not path.is_file():
             fixed[det.index] = "cad_missing"
@@ -96,31 +106,33 @@ def _write_atomic(path: Path, rows: Sequence[Sequence[str]], header: bool) -> No
     os.replace(tmp, path)
 
 
-def _run_frame(root: str, depth: str, cad_root: str | None, index: int, parts: str) -> str:
+def _run_frame(root: str, depth: str, cad_root: str | None, val_scenes: bool, index: int, parts: str) -> str:
     from .data.scannet25k import ScanNet25k
 
     data = _worker.get("data")
-    if data is None or _worker.get("data_key") != (root, depth, cad_root):
-        data = _worker["data"] = ScanNet25k(root, depth, cad_root)
-        _worker["data_key"] = (root, depth, cad_root)
+    if data is None or _worker.get("data_key") != (root, depth, cad_root, val_scenes):
+        data = _worker["data"] = ScanNet25k(root, depth, cad_root, val_scenes)
+        _worker["data_key"] = (root, depth, cad_root, val_scenes)
     ref = data.frames[index]
     rows = frame_rows(data, ref, _worker["aligner"])
     _write_atomic(Path(parts) / part_name(ref.scene, ref.frame), rows, header=False)
     return part_name(ref.scene, ref.frame)
 
 
-def _frame_task(item: tuple[str, str, str | None, int, str]) -> str:
+def _frame_task(item: tuple[str, str, str | None, bool, int, str]) -> str:
     return _run_frame(*item)
 
 
 def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers: int = 1,
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
-            cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None) -> dict[str, Any]:
+            cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
+            val_scenes: bool = True) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 
     scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
-    without merging: a partial run, finished by a later call); workers: local processes, or with
+    without merging: a partial run, finished by a later call); val_scenes: only the scenes of
+    ``Dataset/scan2cad_val_scenes.json`` when it exists (the authors' rule); workers: local processes, or with
     ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``).
     Returns counts: frames done before, done now, rows written. See the module docstring for
     resume and atomicity.
@@ -131,7 +143,7 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
 
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
-    data = ScanNet25k(root, depth, cad_root)
+    data = ScanNet25k(root, depth, cad_root, val_scenes)
     refs = [(i, r) for i, r in enumerate(data.frames) if not scenes or r.scene in scenes]
     if scenes:
         unknown = sorted(set(scenes) - {r.scene for _, r in refs})
@@ -148,7 +160,7 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     if limit is not None:
         todo = todo[: max(0, int(limit))]
     cache = str(pool_cache if pool_cache is not None else out.with_name(out.name + ".pools"))
-    args = (str(root), depth, None if cad_root is None else str(cad_root))
+    args = (str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
     bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
     try:
         if workers == 1 and ray is None:

@@ -138,9 +138,28 @@ def test_bad_inputs_are_named_or_become_statuses(export, tmp_path):
     Image.fromarray(labels).save(root / "Images" / ref.scene / "roca_sam_masks" / f"{ref.frame}.png")
     rows = frame_rows(data, data.frames[0], _FailingAligner())
     assert rows[-1][-1] == "cad_missing"
+    # a class outside the benchmark's nine: a status (the authors drop such detections)
+    per_frame[key].append({"scene_cad_id": ["04379243x", "odd"], "score": 0.5})
+    (root / "Dataset" / "roca_per_frame.json").write_text(json.dumps(per_frame))
+    data = ScanNet25k(root)
+    assert frame_rows(data, data.frames[0], _FailingAligner())[-1][-1] == "other_category"
+    # frames the authors skip: a non-finite pose, a missing mask file -> every detection gets the status
+    pose_file = root / "Images" / ref.scene / "pose" / f"{ref.frame}.txt"
+    good_pose = pose_file.read_text()
+    pose_file.write_text("\n".join(["-inf -inf -inf -inf"] * 4) + "\n")
+    rows = frame_rows(data, data.frames[0], _FailingAligner())
+    assert {r[-1] for r in rows} == {"bad_pose"} and len(rows) == len(data.frames[0].detections)
+    pose_file.write_text(good_pose)
+    mask_file = root / "Images" / ref.scene / "roca_sam_masks" / f"{ref.frame}.png"
+    mask_file.rename(mask_file.with_suffix(".bak"))
+    assert {r[-1] for r in frame_rows(data, data.frames[0], _FailingAligner())} == {"no_mask_file"}
+    mask_file.with_suffix(".bak").rename(mask_file)
     # a malformed pose and a missing depth file: one line naming the file
-    (root / "Images" / ref.scene / "pose" / f"{ref.frame}.txt").write_text("1 2 x\n")
+    pose_file.write_text("1 2 x\n")
     with pytest.raises(InputError, match=r"pose: .*\.txt"):
+        data.load(ref)
+    pose_file.write_text("1 0 0\n0 1 0\n0 0 1\n")
+    with pytest.raises(InputError, match=r"pose: .*\.txt: expected a 4x4"):
         data.load(ref)
     other = data.frames[1]
     (root / "Images" / other.scene / "finetuned_depth" / f"{other.frame}.png").unlink()
@@ -148,6 +167,13 @@ def test_bad_inputs_are_named_or_become_statuses(export, tmp_path):
         data.load(other)
     with pytest.raises(InputError, match="--depth"):
         ScanNet25k(root, depth="sensor")
+    # only the scenes of scan2cad_val_scenes.json (when present), as the authors' evaluation reads
+    listed = root / "Dataset" / "scan2cad_val_scenes.json"
+    listed.write_text(json.dumps({ref.scene: []}))
+    assert {f.scene for f in ScanNet25k(root).frames} == {ref.scene}
+    assert len({f.scene for f in ScanNet25k(root, val_scenes=False).frames}) == 2
+    listed.unlink()
+    assert len({f.scene for f in ScanNet25k(root).frames}) == 2
 
 
 def test_predict_cli_and_eval_read_the_csv(export, tmp_path, capsys):

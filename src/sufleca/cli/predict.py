@@ -21,6 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1); with --ray, Ray actors")
     add_ray_argument(p)
     p.add_argument("--scenes", nargs="+", default=None, help="only these scenes")
+    p.add_argument("--all-scenes", action="store_true", help="every scene of roca_per_frame.json, not only those "
+                   "of Dataset/scan2cad_val_scenes.json (which, when present, limits the run, as the authors do)")
     p.add_argument("--limit", type=int, default=None, help="only the next N frames still to do (a partial run)")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
     p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
         AlignerConfig.from_dict(config)  # unknown keys refused here, in one line, before any work
     info = predict(args.data, args.out, depth=args.depth, workers=args.workers, ray=args.ray, scenes=args.scenes,
                    limit=args.limit, model=args.model, device=args.device, pool_cache=args.pool_cache,
-                   config=config, cad_root=args.cads, progress=not args.no_progress)
+                   config=config, cad_root=args.cads, progress=not args.no_progress,
+                   val_scenes=not args.all_scenes)
     if info["finished"]:
         print(f"wrote {info['rows']} rows for {info['frames']} frames to {info['csv']} "
               f"({info['done_before']} frames done before, {info['done_now']} now)")

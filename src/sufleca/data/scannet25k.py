@@ -14,7 +14,10 @@ Read and written here (``docs/datasets.md`` says it field by field)::
 
 A detection is ``{"scene_cad_id": [catid, model_id], "score": float, "det_score": float, ...}``
 (``det_score`` defaults to 1, ``score`` to 0; a detection without ``scene_cad_id`` is skipped).
-Facts from the public repositories snt-arg/SUFLECA (evaluation/eval_sv.py) and cangumeli/ROCA.
+As the authors' evaluation does: only the scenes listed in ``scan2cad_val_scenes.json`` are read
+when that file exists (``val_scenes=False`` reads all); a frame without a mask file or with a
+non-finite pose is not aligned (``SkippedFrame``: its detections get that status). Facts from the
+public repositories snt-arg/SUFLECA (evaluation/eval_sv.py) and cangumeli/ROCA.
 """
 
 from __future__ import annotations
@@ -34,6 +37,14 @@ from .dataset import CATID_TO_CLASS, CLASS_TO_CATID, _read_json
 
 DEPTH_FOLDERS = {"true": "true_depth", "finetuned": "finetuned_depth"}
 
+
+class SkippedFrame(Exception):
+    """A frame the authors' evaluation skips (no mask file, a non-finite pose): ``status`` is what
+    its detections' rows say (``no_mask_file``, ``bad_pose``), ``message`` names the file."""
+
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +106,8 @@ class ScanNet25k:
     with its detections; ``load`` reads one frame; ``cad_path`` gives a detection's mesh.
     """
 
-    def __init__(self, root: str | Path, depth: str = "finetuned", cad_root: str | Path | None = None) -> None:
+    def __init__(self, root: str | Path, depth: str = "finetuned", cad_root: str | Path | None = None,
+                 val_scenes: bool = True) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise InputError(f"--data: {self.root} is not a folder")
@@ -115,6 +127,14 @@ class ScanNet25k:
             if not isinstance(dets, list):
                 raise InputError(f"{per_frame_path}: {key}: detections must be a list")
             frames.append(FrameRef(parts[0], parts[2][:-4], tuple(_detections(dets, f"{per_frame_path}: {key}"))))
+        self.scene_list: Path | None = None
+        listed = self.root / "Dataset" / "scan2cad_val_scenes.json"
+        if val_scenes and listed.is_file():  # the authors keep only the frames of these scenes
+            keep = _read_json(listed)
+            if not isinstance(keep, dict):
+                raise InputError(f"{listed}: expected an object keyed by scene")
+            frames = [f for f in frames if f.scene in keep]
+            self.scene_list = listed
         self.frames: list[FrameRef] = sorted(frames, key=lambda f: (f.scene, f.frame))
 
     def scene_dir(self, scene: str) -> Path:
@@ -122,7 +142,8 @@ class ScanNet25k:
 
     def load(self, ref: FrameRef) -> LoadedFrame:
         """Read a frame's colour image, depth (millimetres -> metres), mask image, intrinsics and pose.
-        Raises InputError naming the file on a missing or malformed one."""
+        Raises InputError naming the file on a missing or malformed one, ``SkippedFrame`` for a
+        frame the authors skip (no mask file, a non-finite pose)."""
         d = self.scene_dir(ref.scene)
         image = _image(d / "color" / f"{ref.frame}.jpg", "RGB")
         H, W = image.shape[:2]
@@ -130,7 +151,10 @@ class ScanNet25k:
         if depth_img.mode in ("L", "P", "RGB", "RGBA", "1"):
             raise InputError(f"{d / self.depth_folder / f'{ref.frame}.png'}: 8-bit image, expected 16-bit millimetres")
         depth = np.asarray(depth_img, dtype=np.float32) / 1000.0
-        labels = np.asarray(_open(d / "roca_sam_masks" / f"{ref.frame}.png"), dtype=np.int32)
+        mask_path = d / "roca_sam_masks" / f"{ref.frame}.png"
+        if not mask_path.is_file():
+            raise SkippedFrame("no_mask_file", f"{mask_path}: file not found (the frame is skipped)")
+        labels = np.asarray(_open(mask_path), dtype=np.int32)
         for name, arr in (("depth", depth), ("mask", labels)):
             if arr.shape[:2] != (H, W):
                 raise InputError(f"{d}: {name} of frame {ref.frame} is {arr.shape[1]}x{arr.shape[0]}, the image {W}x{H}")
@@ -140,8 +164,10 @@ class ScanNet25k:
         camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
         pose_path = d / "pose" / f"{ref.frame}.txt"
         M = read_matrix(pose_path, "pose")
-        if M.shape != (4, 4) or not np.all(np.isfinite(M)):
-            raise InputError(f"pose: {pose_path}: expected a finite 4x4 camera-to-world matrix")
+        if M.shape != (4, 4):
+            raise InputError(f"pose: {pose_path}: expected a 4x4 camera-to-world matrix, got {M.shape}")
+        if not np.all(np.isfinite(M)):  # ScanNet marks lost tracking so: the authors skip the frame
+            raise SkippedFrame("bad_pose", f"pose: {pose_path}: not finite (the frame is skipped)")
         R = M[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise InputError(f"pose: {pose_path}: the rotation part is not a rotation")
