@@ -1,12 +1,16 @@
-"""Throughput of ``sufleca predict`` on a synthetic ScanNet25k-layout export: 1 worker vs 2 workers.
+"""Throughput of ``sufleca predict`` on a synthetic ScanNet25k-layout export: 1 worker, 2 workers, local Ray.
 
     sufleca data make --split test --n 42 --seed 0 --degrade mono --layout scannet25k --out ../datasets/s25k_test
     .venv/bin/python bench/bench_predict.py --data ../datasets/s25k_test
 
 The baseline is one worker, run in the same process first (render pools built once into a shared
-cache before either timed run, as a dataset run builds them once per CAD). Then a rerun of the
-finished one-worker output checks that no pool is rebuilt. Prints a table, writes
-bench/results/predict.json. Ray is not measured (``--ray`` is not built yet).
+cache before any timed run, as a dataset run builds them once per CAD). Then 2 local worker
+processes and 2 actors on a local Ray instance (its start included) do the same frames. Start-up is
+the wall time of a fresh ``sufleca predict --limit 1`` process up to its first frame written, with
+the pools built (``startup_s``) and with none (``startup_cold_s``: the first frame's pools built
+too). Peak memory per worker: the one-worker process, and the largest spawned worker. A rerun of
+the finished one-worker output checks that no pool is rebuilt. Prints a table, writes
+bench/results/predict.json.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import json
 import platform
 import resource
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,47 +32,67 @@ from sufleca.predict import predict
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def startup(data: str, out: Path, pools: Path) -> float:
+    """Wall seconds of a fresh ``sufleca predict --limit 1`` process (one frame)."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "sufleca", "predict", "--data", data, "--out", str(out), "--limit", "1",
+                    "--pool-cache", str(pools), "--no-progress"], check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a ScanNet25k-layout dataset (data make --layout scannet25k)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "predict.json"))
+    ap.add_argument("--no-ray", action="store_true", help="skip the Ray run")
     args = ap.parse_args()
     data = ScanNet25k(args.data)
     n_det = sum(len(f.detections) for f in data.frames)
     work = Path(tempfile.mkdtemp(prefix="bench_predict_"))
     pools = work / "pools"
-    t0 = time.perf_counter()
-    predict(args.data, work / "warm.csv", limit=1, pool_cache=pools, progress=False)  # model load, numba
-    startup = time.perf_counter() - t0
     # build every CAD's pool once (offline work of a dataset run), untimed
     predict(args.data, work / "pools.csv", pool_cache=pools, progress=False)
     rows = {}
-    for workers in (1, 2):
+    runs = [("workers_1", 1, None), ("workers_2", 2, None)] + ([] if args.no_ray else [("ray_local_2", 2, "")])
+    peak_mb = {"workers_1": None, "workers_2": None}
+    for name, workers, ray in runs:
         t = time.perf_counter()
-        predict(args.data, work / f"w{workers}.csv", workers=workers, pool_cache=pools, progress=False)
+        predict(args.data, work / f"{name}.csv", workers=workers, ray=ray, pool_cache=pools, progress=False)
         dt = time.perf_counter() - t
-        rows[f"workers_{workers}"] = {"seconds": dt, "instances_per_s": n_det / dt}
+        rows[name] = {"seconds": dt, "instances_per_s": n_det / dt}
+        if name == "workers_1":
+            peak_mb["workers_1"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        if name == "workers_2":  # the spawned workers have exited: the largest one's peak
+            peak_mb["workers_2"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    if not args.no_ray:
+        import ray
+
+        ray.shutdown()
     n_pools = len(list(pools.glob("*.npz")))
-    predict(args.data, work / "w1.csv", pool_cache=pools, progress=False)  # a rerun: nothing to do
+    predict(args.data, work / "workers_1.csv", pool_cache=pools, progress=False)  # a rerun: nothing to do
     rebuilt = len(list(pools.glob("*.npz"))) - n_pools
-    same = (work / "w1.csv").read_text() == (work / "w2.csv").read_text()
-    ratio = rows["workers_2"]["instances_per_s"] / rows["workers_1"]["instances_per_s"]
+    ref = (work / "workers_1.csv").read_text()
+    same = {name: (work / f"{name}.csv").read_text() == ref for name in rows if name != "workers_1"}
+    warm = startup(args.data, work / "start_warm.csv", pools)
+    cold = startup(args.data, work / "start_cold.csv", work / "empty_pools")
+    base = rows["workers_1"]["instances_per_s"]
     result = {
         "instances_per_s": {k: round(v["instances_per_s"], 3) for k, v in rows.items()},
-        "speedup_workers_2": round(ratio, 3), "startup_s": round(startup, 2),
-        "per_instance_ms_median_1_worker": round(1e3 / rows["workers_1"]["instances_per_s"], 1),
-        "peak_mb_main_process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "pools_built_on_rerun": rebuilt, "identical_rows_1_vs_2_workers": same,
+        "speedup": {k: round(v["instances_per_s"] / base, 3) for k, v in rows.items() if k != "workers_1"},
+        "startup_s": round(warm, 2), "startup_cold_s": round(cold, 2),
+        "per_instance_ms_median": round(1e3 / base, 1),
+        "peak_mb_per_worker": {k: None if v is None else round(v, 1) for k, v in peak_mb.items()},
+        "pools_built_on_rerun": rebuilt, "identical_rows_to_1_worker": same,
         "frames": len(data.frames), "detections": n_det, "data": data.root.name,
         "machine": f"{platform.machine()}, {platform.processor() or ''}".strip(", "),
         "command": "python bench/bench_predict.py --data ../datasets/s25k_test",
     }
     print(f"{'run':12} {'seconds':>9} {'inst/s':>8} {'x':>6}")
     for k, v in rows.items():
-        print(f"{k:12} {v['seconds']:>9.1f} {v['instances_per_s']:>8.2f} "
-              f"{v['instances_per_s'] / rows['workers_1']['instances_per_s']:>6.2f}")
-    print(f"start-up {startup:.1f} s (first frame, model load included); pools rebuilt on rerun {rebuilt}; "
-          f"rows identical 1 vs 2 workers: {same}")
+        print(f"{k:12} {v['seconds']:>9.1f} {v['instances_per_s']:>8.2f} {v['instances_per_s'] / base:>6.2f}")
+    print(f"start-up {warm:.1f} s with the pools built, {cold:.1f} s without (a fresh process, first frame); "
+          f"peak MB per worker {result['peak_mb_per_worker']}; pools rebuilt on rerun {rebuilt}; "
+          f"rows identical to 1 worker: {same}")
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")
     shutil.rmtree(work)

@@ -1,0 +1,142 @@
+"""Retrieval decided by geometry: image-only retrieval vs aligning the K best and keeping the best verified.
+
+    sufleca data make --split test --n 120 --seed 0 --degrade mono --out ../datasets/test
+    sufleca data make --split test --n 120 --seed 0 --degrade none --out ../datasets/test_clean
+    sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
+    .venv/bin/python bench/bench_retrieval_verified.py --split val=../datasets/val      # choose K
+    .venv/bin/python bench/bench_retrieval_verified.py --split mono=../datasets/test --split clean=../datasets/test_clean
+
+Per split: an index of every CAD of the split (``meshes/``, categories from the annotations, the
+shipped model and retrieval head), then for every annotated instance of the first ``--frames``
+frames: category-gated retrieval of the ``max(--ks)`` best CADs (the category is given, as
+``--category`` gives it), each aligned to the instance (``Aligner.align_candidates``: one shared
+featurisation), and, as the baseline, the true CAD aligned. For each K the chosen CAD is the best
+verified among the first K (K = 1 is image-only retrieval: the top CAD). Reported per split:
+``image_only`` {top1_same_category, inst_acc}, ``verified`` {K: {top1_same_category, inst_acc,
+median_ms}}, ``gt_cad`` {inst_acc}; top1_same_category: the chosen CAD is the instance's own CAD;
+inst_acc: alignment accuracy (%, 10 cm / 20 deg / 20 %, symmetry-aware) of the chosen CAD's pose
+against the annotation; median_ms: retrieval + alignment of K candidates per instance, render pools
+excluded (built once per CAD, offline). Prints a table, writes bench/results/retrieval_verified.json
+(one entry per split name; an existing file's other splits are kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sufleca.data.dataset import FrameDataset
+from sufleca.eval.errors import AccuracyConfig, pose_errors
+from sufleca.models.registry import load_featurizer
+from sufleca.pipeline import Aligner, candidate_score
+from sufleca.retrieval import CadSource, build_index, retrieve
+from sufleca.retrieval.head import retrieval_featurizer
+from sufleca.types import Observation
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path) -> dict:
+    root = root.resolve()
+    ds = FrameDataset(root)
+    cats: dict[str, str] = {}
+    for i in range(len(ds)):
+        for o in ds[i].objects:
+            cats[o.mesh_file] = o.category
+    sources = [CadSource(cad_id=Path(m).stem, path=str(root / m), category=c) for m, c in sorted(cats.items())]
+    base = load_featurizer(None)
+    feat = retrieval_featurizer(base, "auto")
+    t0 = time.perf_counter()
+    index = build_index(sources, feat, out=work / f"{name}.idx", progress=True)
+    build_s = time.perf_counter() - t0
+    aligner = Aligner(model=base, pool_cache=work / "pools")
+    kmax = max(ks)
+    rows = []
+    n = min(frames, len(ds))
+    for fi in tqdm(range(n), desc=f"{name} frames", unit="frame", file=sys.stderr):
+        frame = ds[fi]
+        for o in frame.objects:
+            mask = frame.masks == o.instance_id
+            if not mask.any():
+                continue
+            obs = Observation(frame.rgb, frame.depth, mask, frame.camera)
+            t = time.perf_counter()
+            hits = retrieve(frame.rgb, mask, index, feat, category=o.category, top=kmax)
+            t_ret = (time.perf_counter() - t) * 1e3
+            meshes = [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix()) for h in hits]
+            results, _ = aligner.align_candidates(obs, meshes)
+            gt_res = aligner.align(obs, ds.load_mesh(o.mesh_file))
+            totals = [r.timings_ms.get("total", 0.0) for r in results]
+            # every candidate's total includes the shared lifting + featurisation once
+            shared = results[0].timings_ms.get("featurize", 0.0) if results else 0.0
+            own = [max(tt - shared, 0.0) for tt in totals]
+            rows.append({"gt": o.T_cam_from_cad, "sym": o.symmetry, "cad": Path(o.mesh_file).stem,
+                         "cands": [h.cad_id for h in hits], "scores": [candidate_score(r) for r in results],
+                         "poses": [r.T_cam_from_cad if r.ok else None for r in results],
+                         "gt_pose": gt_res.T_cam_from_cad if gt_res.ok else None,
+                         "t_ret": t_ret, "shared": shared, "own": own})
+    acc = AccuracyConfig()
+
+    def accuracy(poses):
+        err = pose_errors(poses, [r["gt"] for r in rows], [r["sym"] for r in rows], acc)
+        return round(100.0 * float(np.mean(err.correct(acc))), 2)
+
+    out = {"verified": {}}
+    for k in ks:
+        chosen, poses, ms = [], [], []
+        for r in rows:
+            sc = r["scores"][:k]
+            j = int(np.argmax(sc)) if sc and np.isfinite(max(sc)) else 0
+            chosen.append(bool(r["cands"]) and r["cands"][j] == r["cad"])
+            poses.append(r["poses"][j] if r["poses"] else None)
+            ms.append(r["t_ret"] + r["shared"] + sum(r["own"][:k]))
+        entry = {"top1_same_category": round(float(np.mean(chosen)), 4), "inst_acc": accuracy(poses),
+                 "median_ms": round(statistics.median(ms), 1)}
+        out["verified"][str(k)] = entry
+        if k == 1:
+            out["image_only"] = {"top1_same_category": entry["top1_same_category"], "inst_acc": entry["inst_acc"]}
+    out["gt_cad"] = {"inst_acc": accuracy([r["gt_pose"] for r in rows])}
+    out.update({"n_instances": len(rows), "frames": n, "n_cads": index.n_cads, "index_build_s": round(build_s, 1),
+                "data": root.name, "chance_top1": round(float(np.mean(
+                    [1.0 / max(1, sum(1 for c in cats.values() if c == cats[m])) for m in cats])), 4)})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", action="append", required=True, metavar="NAME=DIR", help="a named dataset folder")
+    ap.add_argument("--ks", default="1,2,3,5", help="candidate counts K (1 = image-only)")
+    ap.add_argument("--frames", type=int, default=40, help="frames per split (default 40)")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "retrieval_verified.json"))
+    args = ap.parse_args()
+    ks = sorted({int(k) for k in args.ks.split(",")} | {1})
+    path = Path(args.out)
+    result = json.loads(path.read_text()) if path.is_file() else {}
+    with tempfile.TemporaryDirectory(prefix="bench_rv_") as tmp:
+        for spec in args.split:
+            name, _, d = spec.partition("=")
+            res = run_split(name, Path(d), ks, args.frames, Path(tmp))
+            res["command"] = (f"python bench/bench_retrieval_verified.py --split {name}=../datasets/{Path(d).name} "
+                              f"--ks {args.ks} --frames {args.frames}")
+            result[name] = res
+            print(f"\n{name}: {res['n_instances']} instances, {res['n_cads']} CADs (chance top-1 among the "
+                  f"category {res['chance_top1']:.3f}); true CAD: inst_acc {res['gt_cad']['inst_acc']:.1f} %")
+            print(f"{'K':>3} {'top1 same cat':>14} {'inst_acc %':>11} {'x image-only':>13} {'median ms':>10}")
+            base = res["image_only"]["top1_same_category"]
+            for k, e in res["verified"].items():
+                ratio = e["top1_same_category"] / base if base else float("nan")
+                print(f"{k:>3} {e['top1_same_category']:>14.3f} {e['inst_acc']:>11.1f} {ratio:>13.2f} {e['median_ms']:>10.0f}")
+            path.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
