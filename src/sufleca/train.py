@@ -567,12 +567,15 @@ def augment_batch(crops: CropSet, idx: torch.Tensor, input_size: int, loss_size:
 
 @torch.no_grad()
 def evaluate_noc(model: FeatureModel, crops: CropSet, batch_size: int = 32,
-                 device: torch.device | str = "cpu") -> dict[str, float]:
+                 device: torch.device | str = "cpu", per_object: bool = False) -> dict[str, Any]:
     """Symmetry-aware NOC error (Euclidean, NOC units) on the target object of each crop.
 
     ``crops`` must be built with ``context = 1`` (the pipeline's crops) at the model's input size;
     predictions are bilinearly upsampled logits' expectations at the crop resolution. Returns
-    mean and median over all evaluated pixels, mean of per-object means, and counts.
+    mean and median over all evaluated pixels, mean of per-object means, and counts. With
+    ``per_object``, ``objects`` lists per crop ``source``, ``error`` (its mean symmetric error) and
+    ``quarter_turn_error`` (the same error with any quarter turn about up allowed: far below
+    ``error`` when the prediction is the object turned by a quarter or half turn).
     """
     if crops.context != 1:
         raise InputError(f"evaluate_noc: crops need context 1 (pipeline crops), got {crops.context}")
@@ -584,6 +587,7 @@ def evaluate_noc(model: FeatureModel, crops: CropSet, batch_size: int = 32,
     was = model.training
     model.eval()
     errs, per_obj = [], []
+    objects: list[dict[str, Any]] = []
     for s in range(0, len(crops), batch_size):
         sl = slice(s, s + batch_size)
         x = crops.rgb[sl].to(device).float() / 255
@@ -601,14 +605,21 @@ def evaluate_noc(model: FeatureModel, crops: CropSet, batch_size: int = 32,
             e = symmetric_noc_error(pred[j][:, sel].T, crops.noc[i].float()[:, sel].T, k)
             errs.append(e)
             per_obj.append(float(e.mean()))
+            if per_object:
+                e4 = symmetric_noc_error(pred[j][:, sel].T, crops.noc[i].float()[:, sel].T, 4)
+                objects.append({"source": list(crops.sources[i]), "error": float(e.mean()),
+                                "quarter_turn_error": min(float(e4.mean()), float(e.mean()))})
     model.train(was)
     if not errs:
         return {"mean": float("nan"), "median": float("nan"), "object_mean": float("nan"),
                 "n_objects": 0, "n_pixels": 0}
     allv = torch.cat(errs)
-    return {"mean": float(allv.mean()), "median": float(allv.median()),
-            "object_mean": float(np.mean(per_obj)), "object_median": float(np.median(per_obj)),
-            "n_objects": len(per_obj), "n_pixels": int(allv.numel())}
+    out: dict[str, Any] = {"mean": float(allv.mean()), "median": float(allv.median()),
+                           "object_mean": float(np.mean(per_obj)), "object_median": float(np.median(per_obj)),
+                           "n_objects": len(per_obj), "n_pixels": int(allv.numel())}
+    if per_object:
+        out["objects"] = objects
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
