@@ -13,6 +13,7 @@ many workers ran them, nor on what ran them.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import os
@@ -33,8 +34,9 @@ def part_name(scene: str, frame: str) -> str:
 
 
 def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[str, Any] | None,
-                 one_thread: bool = True) -> None:
-    """Load the model and make the worker's ``Aligner`` (once per process)."""
+                 retrieve: tuple[str, int, bool] | None = None, one_thread: bool = True) -> None:
+    """Load the model and make the worker's ``Aligner`` (once per process); with ``retrieve`` =
+    (index folder, K, only where the CAD is missing) also open the retrieval index."""
     from .config import AlignerConfig
     from .pipeline import Aligner
 
@@ -45,15 +47,45 @@ def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[s
         torch.set_num_threads(1)
     cfg = AlignerConfig.from_dict(config or {})
     _worker["aligner"] = Aligner(cfg, model=model, pool_cache=pool_cache, device=device)
+    _worker["retrieval"] = None
+    if retrieve is not None:
+        from .retrieval.head import open_index
+
+        index, feat = open_index(retrieve[0], _worker["aligner"].model)
+        _worker["retrieval"] = Retrieval(index, feat, int(retrieve[1]), bool(retrieve[2]))
 
 
-def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
+@dataclasses.dataclass
+class Retrieval:
+    """``--retrieve``: the index and the featuriser that reads it, K (``--verify-top``), whether
+    only detections whose CAD file is missing retrieve, and the meshes loaded so far."""
+
+    index: Any
+    featurizer: Any
+    k: int
+    only_missing: bool
+    meshes: dict = dataclasses.field(default_factory=dict)
+
+
+def cad_ids(cad_id: str, category: str | None) -> tuple[str, str]:
+    """(catid, model id) of an index CAD: ``<catid>/<model_id>/...`` for an index built from a
+    ShapeNet-layout folder, else (its category, its id)."""
+    parts = cad_id.split("/")
+    if len(parts) >= 2 and parts[0].isdigit():
+        return parts[0], parts[1]
+    return category or "", cad_id
+
+
+def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = None) -> list[list[str]]:
     """The CSV rows of one frame (``ScanNet25k``, its ``FrameRef``, an ``Aligner``): one per detection.
 
     A detection whose class is not one of the benchmark's nine gets ``other_category`` (the authors
     drop those), one whose mask is empty or whose CAD file is missing ``no_mask`` / ``cad_missing``,
     every detection of a frame the authors skip (``SkippedFrame``: no mask file, non-finite pose)
     that frame's status; all with empty pose columns. A failed alignment gets its status.
+    With ``retrieval``, a detection's CAD is the verified choice among the K best of the index
+    (``retrieval.verified.align_retrieved``, gated by the detection's class), for every detection or
+    only those whose CAD file is missing; the row names the chosen CAD.
     """
     from .data.dataset import CATID_TO_CLASS
     from .data.scannet25k import SkippedFrame
@@ -66,6 +98,7 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
                 + [repr(d.object_score), "", skip.status] for d in ref.detections]
     rows = []
     masks, cads, dets, fixed = [], [], [], {}
+    retrieved: dict[int, tuple[str, str, Any]] = {}
     for det in ref.detections:
         mask = frame.labels == det.index
         path = data.cad_path(det)
@@ -73,6 +106,8 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
             fixed[det.index] = "other_category"
         elif not mask.any():
             fixed[det.index] = "no_mask"
+        elif retrieval is not None and (not retrieval.only_missing or not path.is_file()):
+            retrieved[det.index] = _retrieve(retrieval, aligner, frame, mask, det)
         elif not path.is_file():
             fixed[det.index] = "cad_missing"
         else:
@@ -82,8 +117,12 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
     results = dict(zip([d.index for d in dets], aligner.align_many(
         frame.image, frame.depth, frame.camera, masks, cads, [d.object_score for d in dets]))) if dets else {}
     for det in ref.detections:
-        head = [ref.scene, ref.frame, str(det.index), det.catid, det.model_id]
-        res = results.get(det.index)
+        catid, model_id, res = det.catid, det.model_id, results.get(det.index)
+        if det.index in retrieved:
+            catid, model_id, res = retrieved[det.index]
+            if isinstance(res, str):
+                fixed[det.index], res = res, None
+        head = [ref.scene, ref.frame, str(det.index), catid, model_id]
         if res is None or not res.ok:
             status = fixed.get(det.index) or res.status
             rows.append(head + [""] * 10 + [repr(det.object_score), "", status])
@@ -93,6 +132,26 @@ def frame_rows(data: Any, ref: Any, aligner: Any) -> list[list[str]]:
         rows.append(head + [repr(float(x)) for x in (*T.t, *quat_from_matrix(T.R), *T.s)]
                     + [repr(det.object_score), fit, res.status])
     return rows
+
+
+def _retrieve(retrieval: Retrieval, aligner: Any, frame: Any, mask: Any, det: Any) -> tuple[str, str, Any]:
+    """(catid, model id, result) of the verified choice among the K best CADs of the detection's
+    class, or (its catid, its model id, a status) when there is none: ``no_cad_of_class`` (the
+    library has no CAD of it), ``retrieval_failed`` (a library mesh cannot be read)."""
+    from .retrieval.verified import align_retrieved
+    from .types import Observation
+
+    if det.catid not in retrieval.index.categories:  # no CAD of this class in the library
+        return det.catid, det.model_id, "no_cad_of_class"
+    obs = Observation(frame.image, frame.depth, mask, frame.camera, det.object_score)
+    try:
+        cands, chosen = align_retrieved(aligner, obs, retrieval.index, retrieval.featurizer, retrieval.k,
+                                        category=det.catid, unit_check=False, mesh_cache=retrieval.meshes)
+    except InputError:  # e.g. an index CAD whose mesh file is gone: a status, the run goes on
+        return det.catid, det.model_id, "retrieval_failed"
+    pick = cands[chosen if chosen is not None else 0]
+    catid, model_id = cad_ids(pick.hit.cad_id, pick.hit.category)
+    return catid, model_id, pick.result
 
 
 def _write_atomic(path: Path, rows: Sequence[Sequence[str]], header: bool) -> None:
@@ -114,7 +173,7 @@ def _run_frame(root: str, depth: str, cad_root: str | None, val_scenes: bool, in
         data = _worker["data"] = ScanNet25k(root, depth, cad_root, val_scenes)
         _worker["data_key"] = (root, depth, cad_root, val_scenes)
     ref = data.frames[index]
-    rows = frame_rows(data, ref, _worker["aligner"])
+    rows = frame_rows(data, ref, _worker["aligner"], _worker.get("retrieval"))
     _write_atomic(Path(parts) / part_name(ref.scene, ref.frame), rows, header=False)
     return part_name(ref.scene, ref.frame)
 
@@ -127,12 +186,15 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
             cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
-            val_scenes: bool = True) -> dict[str, Any]:
+            val_scenes: bool = True, retrieve: str | Path | None = None, verify_top: int = 3,
+            retrieve_only_missing: bool = False) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 
     scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
     without merging: a partial run, finished by a later call); val_scenes: only the scenes of
-    ``Dataset/scan2cad_val_scenes.json`` when it exists (the authors' rule); workers: local processes, or with
+    ``Dataset/scan2cad_val_scenes.json`` when it exists (the authors' rule); retrieve: a retrieval
+    index whose verified top-``verify_top`` choice replaces each detection's CAD (with
+    ``retrieve_only_missing``: only where the CAD file is missing; ``frame_rows``); workers: local processes, or with
     ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``).
     Returns counts: frames done before, done now, rows written. See the module docstring for
     resume and atomicity.
@@ -161,10 +223,13 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
         todo = todo[: max(0, int(limit))]
     cache = str(pool_cache if pool_cache is not None else out.with_name(out.name + ".pools"))
     args = (str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
+    if verify_top < 1:
+        raise InputError(f"--verify-top: must be >= 1, got {verify_top}")
+    spec = None if retrieve is None else (str(retrieve), int(verify_top), bool(retrieve_only_missing))
     bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
     try:
         if workers == 1 and ray is None:
-            _init_worker(model, device, cache, config, one_thread=False)
+            _init_worker(model, device, cache, config, spec, one_thread=False)
             _worker["data"], _worker["data_key"] = data, args
             for i in todo:
                 _run_frame(*args, i, str(parts))
@@ -173,7 +238,7 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
             from .parallel import run_tasks
 
             for _, _, err in run_tasks(_frame_task, [(*args, i, str(parts)) for i in todo], _init_worker,
-                                       (model, device, cache, config), workers, ray):
+                                       (model, device, cache, config, spec), workers, ray):
                 if err is not None:
                     raise InputError(err)
                 bar.update(1)

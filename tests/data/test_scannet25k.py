@@ -209,3 +209,52 @@ def test_eval_scenes_reads_the_predict_csv(export, tmp_path, capsys):
     ev = _json.loads((tmp_path / "ev" / "eval_scenes.json").read_text())
     n_gt = len(read_annotations(root / "full_annotations.json"))
     assert ev["n_gt"] == n_gt and ev["inst_acc"] == pytest.approx(100.0)
+
+
+@pytest.mark.slow
+def test_predict_retrieve_replaces_or_fills_the_cads(export, tmp_path):
+    from sufleca.models.registry import load_featurizer
+    from sufleca.retrieval import build_index, discover_cads
+
+    _, src = export
+    root = tmp_path / "s25"
+    shutil.copytree(src, root)
+    feat = load_featurizer("random")
+    small = {"views_per_ring": (6,), "distance_factors": (1.0,)}
+    from sufleca.retrieval import TemplateConfig
+
+    build_index(discover_cads([root / "cads"]), feat, TemplateConfig.from_dict(small), out=tmp_path / "idx",
+                progress=False)
+    pools = tmp_path / "pools"
+    plain = predict(root, tmp_path / "plain.csv", model="random", pool_cache=pools, progress=False)
+    assert plain["finished"]
+    # only where the CAD is missing: with every CAD present, the same CSV
+    same = predict(root, tmp_path / "same.csv", model="random", pool_cache=pools, progress=False,
+                   retrieve=tmp_path / "idx", verify_top=2, retrieve_only_missing=True)
+    assert same["finished"] and _csv(tmp_path / "same.csv") == _csv(tmp_path / "plain.csv")
+    # a detection whose CAD file is gone gets a retrieved CAD of its class instead of cad_missing
+    data = ScanNet25k(root)
+    per_class = {}
+    for f in data.frames:
+        for d in f.detections:
+            per_class.setdefault(d.catid, set()).add(d.model_id)
+    frame, det = next((f, d) for f in data.frames for d in f.detections if len(per_class[d.catid]) > 1)
+    gone = data.cad_path(det)
+    gone.rename(gone.with_suffix(".bak"))
+    build_index(discover_cads([root / "cads"]), feat, TemplateConfig.from_dict(small), out=tmp_path / "idx2",
+                progress=False)  # the library without it
+    filled = predict(root, tmp_path / "filled.csv", model="random", pool_cache=pools, progress=False,
+                     retrieve=tmp_path / "idx2", verify_top=2, retrieve_only_missing=True)
+    assert filled["finished"]
+    row = next(r for r in _csv(tmp_path / "filled.csv")[1:] if r[:3] == [frame.scene, frame.frame, str(det.index)])
+    assert row[3] == det.catid and row[4] != det.model_id and row[-1] not in ("cad_missing", "retrieval_failed")
+    assert (root / "cads" / row[3] / row[4] / "models" / "model_normalized.obj").is_file()
+    gone.with_suffix(".bak").rename(gone)
+    # every detection retrieves: each row names a CAD of its own class that exists in the library
+    every = predict(root, tmp_path / "every.csv", model="random", pool_cache=pools, progress=False,
+                    retrieve=tmp_path / "idx", verify_top=2)
+    assert every["rows"] == plain["rows"]
+    for r in _csv(tmp_path / "every.csv")[1:]:
+        assert (root / "cads" / r[3] / r[4] / "models" / "model_normalized.obj").is_file()
+    with pytest.raises(InputError, match="--verify-top"):
+        predict(root, tmp_path / "bad.csv", model="random", retrieve=tmp_path / "idx", verify_top=0, progress=False)

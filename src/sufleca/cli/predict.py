@@ -24,6 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all-scenes", action="store_true", help="every scene of roca_per_frame.json, not only those "
                    "of Dataset/scan2cad_val_scenes.json (which, when present, limits the run, as the authors do)")
     p.add_argument("--limit", type=int, default=None, help="only the next N frames still to do (a partial run)")
+    p.add_argument("--retrieve", default=None, metavar="INDEX", help="a retrieval index (sufleca index build): "
+                   "each detection's CAD becomes the verified best of its --verify-top K retrieved CADs "
+                   "(gated by the detection's class)")
+    p.add_argument("--verify-top", type=int, default=3, metavar="K", help="candidates per detection with "
+                   "--retrieve (default 3)")
+    p.add_argument("--retrieve-only-missing", action="store_true", help="with --retrieve: only for "
+                   "detections whose CAD file is missing (the others keep their given CAD)")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
     p.add_argument("--config", default=None, help="YAML/JSON AlignerConfig overrides")
     p.add_argument("--pool-cache", default=None, help="render pool folder (default OUT.pools)")
@@ -46,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     info = predict(args.data, args.out, depth=args.depth, workers=args.workers, ray=args.ray, scenes=args.scenes,
                    limit=args.limit, model=args.model, device=args.device, pool_cache=args.pool_cache,
                    config=config, cad_root=args.cads, progress=not args.no_progress,
-                   val_scenes=not args.all_scenes)
+                   val_scenes=not args.all_scenes, retrieve=args.retrieve, verify_top=args.verify_top,
+                   retrieve_only_missing=args.retrieve_only_missing)
     if info["finished"]:
         print(f"wrote {info['rows']} rows for {info['frames']} frames to {info['csv']} "
               f"({info['done_before']} frames done before, {info['done_now']} now)")

@@ -48,14 +48,15 @@ class Candidate:
 
 def align_retrieved(aligner: Any, observation: Observation, index: Any, featurizer: Any, k: int,
                     category: str | None = None, up_axis: str = "+y", cad_scale: float = 1.0,
-                    unit_check: bool = True) -> tuple[list[Candidate], int | None]:
+                    unit_check: bool = True, mesh_cache: dict[str, Mesh] | None = None
+                    ) -> tuple[list[Candidate], int | None]:
     """Retrieve the ``k`` best CADs of ``index`` for ``observation`` (category-gated when given),
     align each with ``aligner`` and choose the best explained. Returns the candidates in retrieval
     order (the chosen one marked) and the chosen index (None when none aligned).
 
     featurizer: the one that reads ``index`` (``head.open_index``); CAD meshes are loaded from the
     index's mesh paths with ``up_axis``, scaled by ``cad_scale`` and, with ``unit_check``, checked
-    (``check_cad_units``).
+    (``check_cad_units``); ``mesh_cache`` (path -> mesh) keeps them across calls (dataset runs).
     """
     if k < 1:
         raise InputError(f"--verify-top: must be >= 1, got {k}")
@@ -66,11 +67,15 @@ def align_retrieved(aligner: Any, observation: Observation, index: Any, featuriz
     for h in hits:
         if h.mesh_path is None:
             raise InputError(f"--index: the index holds no mesh file for CAD {h.cad_id!r}")
-        mesh = load_mesh(h.mesh_path, up_axis=up_axis)
-        if cad_scale != 1.0:
-            mesh = mesh.scaled(cad_scale)
-        if unit_check:
-            check_cad_units(mesh, h.mesh_path)
+        mesh = None if mesh_cache is None else mesh_cache.get(h.mesh_path)
+        if mesh is None:
+            mesh = load_mesh(h.mesh_path, up_axis=up_axis)
+            if cad_scale != 1.0:
+                mesh = mesh.scaled(cad_scale)
+            if unit_check:
+                check_cad_units(mesh, h.mesh_path)
+            if mesh_cache is not None:
+                mesh_cache[h.mesh_path] = mesh
         meshes.append(mesh)
     if k == 1:  # exactly retrieval + alignment of the top CAD
         results, chosen = [aligner.align(observation, meshes[0])], 0
