@@ -37,6 +37,17 @@ def add_ray_argument(p: argparse.ArgumentParser) -> None:
                         "for a local instance with --workers CPUs (needs pip install 'sufleca[cluster]')")
 
 
+def one_thread_per_worker() -> None:
+    """For a worker among several on one machine: one torch thread and one llvmpipe (software GL)
+    rasteriser thread, or the workers fight over the cores. Call before the model and the renderer
+    are made."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    os.environ["LP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, str | None]:
     try:
         return task(item), None

@@ -40,11 +40,10 @@ def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[s
     from .config import AlignerConfig
     from .pipeline import Aligner
 
-    if one_thread:  # a worker among several: one torch thread each, or they fight over the cores
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-        import torch
+    if one_thread:  # a worker among several
+        from .parallel import one_thread_per_worker
 
-        torch.set_num_threads(1)
+        one_thread_per_worker()
     cfg = AlignerConfig.from_dict(config or {})
     _worker["aligner"] = Aligner(cfg, model=model, pool_cache=pool_cache, device=device)
     _worker["retrieval"] = None

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..parallel import add_ray_argument
+from ..parallel import add_ray_argument, one_thread_per_worker
 
 INDEX_VERSION = 1
 
@@ -50,11 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _init_worker(model: str | None, device: str, one_thread: bool = True) -> None:
     from ..models.registry import load_featurizer
 
-    if one_thread:  # a worker among several: one torch thread each, or they fight over the cores
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-        import torch
-
-        torch.set_num_threads(1)
+    if one_thread:  # a worker among several
+        one_thread_per_worker()
     _WORKER["featurizer"] = load_featurizer(model, device=device)
 
 

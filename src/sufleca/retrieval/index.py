@@ -580,13 +580,12 @@ def _init_build_worker(model: str | None, head: str | None, device: str, tcfg: d
                        icfg: dict[str, Any]) -> None:
     """Load the featuriser (``models.registry.load_featurizer`` + ``head.retrieval_featurizer``) and
     a renderer once per worker of a parallel build; one torch thread each."""
-    import torch
-
     from ..models.registry import load_featurizer
+    from ..parallel import one_thread_per_worker
     from ..render.renderer import Renderer
     from .head import retrieval_featurizer
 
-    torch.set_num_threads(1)
+    one_thread_per_worker()
     feat = retrieval_featurizer(load_featurizer(model, device=device), head)
     t = TemplateConfig.from_dict(tcfg)
     side = round(t.render_scale * int(feat.input_size))
