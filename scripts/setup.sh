@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up sufleca on a fresh Debian machine: system libraries for headless rendering, a virtual
 # environment in .venv with the CPU build of torch, and the package (editable).
-# Usage: scripts/setup.sh [dev]   ("dev" adds the test and benchmark extras)
+# Usage: scripts/setup.sh [dev]   ("dev" adds the test and benchmark extras, and Chromium for tests/view)
 # Idempotent: a second run with unchanged pyproject.toml only checks and returns.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,6 +10,8 @@ PY="${PYTHON:-python3}"
 
 # Debian packages: EGL/OpenGL for rendering on the CPU (llvmpipe), libusb for open3d; installed only when missing.
 debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libgles2 libusb-1.0-0)
+# dev: a headless browser and its driver for the browser tests of `sufleca view` (tests/view).
+if [ "$extra" = "dev" ]; then debs+=(chromium chromium-driver); fi
 missing=()
 for d in "${debs[@]}"; do dpkg -s "$d" >/dev/null 2>&1 || missing+=("$d"); done
 if [ ${#missing[@]} -gt 0 ]; then

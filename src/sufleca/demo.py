@@ -95,7 +95,7 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
     echo(format_table(rows))
     echo(f"{int(correct.sum())}/{len(objs)} objects correct at 20 cm / 20° / 20%  "
          f"(scene {t_scene:.1f} s, render pools {t_pools:.1f} s, warm-up {t_warm:.1f} s)")
-    echo(f"wrote {out / 'result.json'}, {out / 'overlay.png'}, {out / 'scene.glb'}")
+    echo(f"wrote {out / 'result.json'}, {out / 'overlay.png'}, {out / 'image.png'}, {out / 'scene.glb'}")
     return payload
 
 

@@ -15,7 +15,8 @@ import sys
 from ..errors import SuflecaError
 
 # Subcommand modules, in the order ``sufleca --help`` lists them.
-COMMAND_MODULES = ("demo", "align", "predict", "pool", "data", "train", "eval", "bench", "index", "retrieve")
+COMMAND_MODULES = ("demo", "align", "predict", "pool", "data", "train", "eval", "bench", "index", "retrieve",
+                   "view")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

@@ -1,4 +1,4 @@
-"""What the alignment commands write: result.json, overlay.png and scene.glb."""
+"""What the alignment commands write: result.json, overlay.png, image.png and scene.glb."""
 
 from __future__ import annotations
 
@@ -34,19 +34,22 @@ write_json = write_json_atomic  # result.json / retrieval.json: strict JSON, NaN
 def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, results: Sequence[AlignmentResult],
                             meshes: Sequence[Mesh], labels: Sequence[str], payload: dict[str, Any],
                             renderer=None) -> list[Path]:
-    """Write ``result.json`` (``payload``), ``overlay.png`` and ``scene.glb`` into ``out_dir``.
+    """Write ``result.json`` (``payload``), ``overlay.png``, ``image.png`` and ``scene.glb`` into ``out_dir``.
 
-    Only results with status "ok" are drawn. The scene holds every instance's lifted points
-    (coloured from the image) and the aligned CADs; when there is nothing to show (no instance got
-    as far as lifted points) no ``scene.glb`` is written and an older one in ``out_dir`` is
-    removed. Returns the written paths.
+    Only results with status "ok" are drawn. ``image.png`` is the input image (H,W,3) as given, and
+    ``result.json`` gets the intrinsics as ``camera`` when ``payload`` has none: ``sufleca view``
+    puts both on the camera frustum. The scene holds every instance's lifted points (coloured from
+    the image) and the aligned CADs; when there is nothing to show (no instance got as far as
+    lifted points) no ``scene.glb`` is written and an older one in ``out_dir`` is removed. Returns
+    the written paths.
     """
     prepare_out_dir(out_dir)
     ok = [(m, r.T_cam_from_cad) for m, r in zip(meshes, results) if r.ok and r.T_cam_from_cad is not None]
     ok_labels = [lab for lab, r in zip(labels, results) if r.ok and r.T_cam_from_cad is not None]
-    paths = [out_dir / "result.json", out_dir / "overlay.png", out_dir / "scene.glb"]
-    write_json(paths[0], payload)
+    paths = [out_dir / "result.json", out_dir / "overlay.png", out_dir / "image.png", out_dir / "scene.glb"]
+    write_json(paths[0], payload if "camera" in payload else {**payload, "camera": camera.to_dict()})
     save_png(paths[1], overlay(image, camera, ok, labels=ok_labels, renderer=renderer))
+    save_png(paths[2], image)
     pts, cols = [], []
     for r in results:
         X = r.diagnostics.get("X_cam")
@@ -56,8 +59,8 @@ def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, re
             uv[:, 0] = np.clip(uv[:, 0], 0, camera.width - 1)
             uv[:, 1] = np.clip(uv[:, 1], 0, camera.height - 1)
             cols.append(image[uv[:, 1], uv[:, 0]])
-    if not export_scene(paths[2], np.concatenate(pts) if pts else None, ok,
+    if not export_scene(paths[3], np.concatenate(pts) if pts else None, ok,
                         point_colors=np.concatenate(cols) if cols else None):
-        paths[2].unlink(missing_ok=True)
+        paths[3].unlink(missing_ok=True)
         paths.pop()
     return paths
