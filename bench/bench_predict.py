@@ -6,8 +6,10 @@
 The baseline is one worker, run in the same process first (render pools built once into a shared
 cache before any timed run, as a dataset run builds them once per CAD). Then 2 local worker
 processes and 2 actors on a local Ray instance (its start included) do the same frames. Start-up is
-the wall time of a fresh ``sufleca predict --limit 1`` process up to its first frame written, with
-the pools built (``startup_s``) and with none (``startup_cold_s``: the first frame's pools built
+what a fresh process costs beyond the work itself: the wall time of a fresh ``sufleca predict
+--limit 1`` process (imports, model load, OpenGL context, the first calls' JIT and caches) minus the
+same one-frame ``predict`` call (its model load included) in this warm process, with the pools built (``startup_s``; the raw wall
+time is ``first_frame_fresh_s``) and with none (``startup_cold_s``: the first frame's pools built
 too). Peak memory per worker: the one-worker process, and the largest spawned worker. A rerun of
 the finished one-worker output checks that no pool is rebuilt. Prints a table, writes
 bench/results/predict.json.
@@ -73,14 +75,19 @@ def main() -> None:
     rebuilt = len(list(pools.glob("*.npz"))) - n_pools
     ref = (work / "workers_1.csv").read_text()
     same = {name: (work / f"{name}.csv").read_text() == ref for name in rows if name != "workers_1"}
-    warm = startup(args.data, work / "start_warm.csv", pools)
-    cold = startup(args.data, work / "start_cold.csv", work / "empty_pools")
+    t = time.perf_counter()
+    predict(args.data, work / "frame0_warm.csv", pool_cache=pools, progress=False, limit=1)
+    frame0 = time.perf_counter() - t  # the first frame's work in a warm process
+    fresh = startup(args.data, work / "start_warm.csv", pools)
+    fresh_cold = startup(args.data, work / "start_cold.csv", work / "empty_pools")
+    warm, cold = fresh - frame0, fresh_cold - frame0
     base = rows["workers_1"]["instances_per_s"]
     result = {
         "instances_per_s": {k: round(v["instances_per_s"], 3) for k, v in rows.items()},
         "speedup": {k: round(v["instances_per_s"] / base, 3) for k, v in rows.items() if k != "workers_1"},
-        "startup_s": round(warm, 2), "startup_cold_s": round(cold, 2),
-        "per_instance_ms_median": round(1e3 / base, 1),
+        "startup_s": round(warm, 2), "startup_cold_s": round(cold, 2), "first_frame_fresh_s": round(fresh, 2),
+        "first_frame_warm_s": round(frame0, 2),
+        "per_instance_ms_median": round(1e3 / base, 1),  # one worker's wall time per instance
         "peak_mb_per_worker": {k: None if v is None else round(v, 1) for k, v in peak_mb.items()},
         "pools_built_on_rerun": rebuilt, "identical_rows_to_1_worker": same,
         "frames": len(data.frames), "detections": n_det, "data": data.root.name,
@@ -90,7 +97,8 @@ def main() -> None:
     print(f"{'run':12} {'seconds':>9} {'inst/s':>8} {'x':>6}")
     for k, v in rows.items():
         print(f"{k:12} {v['seconds']:>9.1f} {v['instances_per_s']:>8.2f} {v['instances_per_s'] / base:>6.2f}")
-    print(f"start-up {warm:.1f} s with the pools built, {cold:.1f} s without (a fresh process, first frame); "
+    print(f"start-up {warm:.1f} s with the pools built, {cold:.1f} s without (a fresh process to its first frame, "
+          f"{fresh:.1f} s, less that frame's {frame0:.1f} s in a warm process); "
           f"peak MB per worker {result['peak_mb_per_worker']}; pools rebuilt on rerun {rebuilt}; "
           f"rows identical to 1 worker: {same}")
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

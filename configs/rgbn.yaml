@@ -1,5 +1,5 @@
 # The rgbn feature model (RGB + depth normals as input; docs/method.md, Feature model inputs),
-# trained as the shipped default (configs/default.yaml) but for model.inputs and 8 epochs instead of 13:
+# trained as the shipped default (configs/default.yaml) but for model.inputs and 10 epochs instead of 13 (the same training time):
 #   sufleca data make --split train --n 2500 --seed 1 --degrade mono --out ../datasets/train
 #   sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
 #   OMP_WAIT_POLICY=PASSIVE sufleca train configs/rgbn.yaml
@@ -28,7 +28,7 @@ model:
   inputs: rgbn
 object_renders: 16000
 symmetry_curriculum: [[0.15, 4], [0.3, 2]]
-epochs: 8  # 13 for the shipped rgb model; 8 fit this session's machine time (see README, The rgbn model)
+epochs: 10  # 13 for the shipped rgb model; 10 rgbn epochs take about the same time here (~75 min) as its 13
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 2.0e-3

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from .config import DEFAULT_VERIFY_TOP
 from .errors import InputError
 
 COLUMNS = ("id_scan", "frame", "instance", "objectCategory", "alignedModelId", "tx", "ty", "tz", "qw", "qx", "qy",
@@ -185,7 +186,7 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
             cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
-            val_scenes: bool = True, retrieve: str | Path | None = None, verify_top: int = 3,
+            val_scenes: bool = True, retrieve: str | Path | None = None, verify_top: int = DEFAULT_VERIFY_TOP,
             retrieve_only_missing: bool = False) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 

@@ -6,9 +6,8 @@ import argparse
 
 import numpy as np
 
+from ..config import DEFAULT_VERIFY_TOP
 from ..errors import InputError
-
-DEFAULT_VERIFY_TOP = 3  # chosen on the val split (bench/bench_retrieval_verified.py, docs/method.md)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

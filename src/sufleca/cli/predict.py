@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..config import DEFAULT_VERIFY_TOP
 from ..parallel import add_ray_argument
 
 
@@ -27,8 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--retrieve", default=None, metavar="INDEX", help="a retrieval index (sufleca index build): "
                    "each detection's CAD becomes the verified best of its --verify-top K retrieved CADs "
                    "(gated by the detection's class)")
-    p.add_argument("--verify-top", type=int, default=3, metavar="K", help="candidates per detection with "
-                   "--retrieve (default 3)")
+    p.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="K", help="candidates per "
+                   f"detection with --retrieve (default {DEFAULT_VERIFY_TOP})")
     p.add_argument("--retrieve-only-missing", action="store_true", help="with --retrieve: only for "
                    "detections whose CAD file is missing (the others keep their given CAD)")
     p.add_argument("--model", default=None, help="feature model name or path (default: the shipped model)")
