@@ -5,7 +5,10 @@
 
 The baseline is one worker, run in the same process first (render pools built once into a shared
 cache before any timed run, as a dataset run builds them once per CAD). Then 2 local worker
-processes and 2 actors on a local Ray instance (its start included) do the same frames. Start-up is
+processes and 2 actors on a local Ray instance (its start included) do the same frames. One worker
+uses both cores for its torch and software-GL threads, each of several workers one: so also one
+worker held to one thread (``workers_1_one_thread``, a spawned process, warmed up), the baseline of
+``speedup_vs_one_thread`` (how well the workers scale, apart from the threads). Start-up is
 what a fresh process costs beyond the work itself: the wall time of a fresh ``sufleca predict
 --limit 1`` process (imports, model load, OpenGL context, the first calls' JIT and caches) minus the
 same one-frame ``predict`` call (its model load included) in this warm process, with the pools built (``startup_s``; the raw wall
@@ -42,6 +45,30 @@ def startup(data: str, out: Path, pools: Path) -> float:
     return time.perf_counter() - t
 
 
+def _one_thread_run(data: str, work: str, pools: str, queue) -> None:
+    """In a spawned process: one worker held to one torch and one llvmpipe thread (as each of
+    several workers is), warmed up on one frame, then timed over every frame; puts the seconds."""
+    from sufleca.parallel import one_thread_per_worker
+
+    one_thread_per_worker()
+    predict(data, Path(work) / "one_thread_warmup.csv", pool_cache=pools, progress=False, limit=1)
+    t = time.perf_counter()
+    predict(data, Path(work) / "one_thread.csv", pool_cache=pools, progress=False)
+    queue.put(time.perf_counter() - t)
+
+
+def one_thread_seconds(data: str, work: Path, pools: Path) -> float:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_one_thread_run, args=(data, str(work), str(pools), queue))
+    proc.start()
+    seconds = queue.get()
+    proc.join()
+    return seconds
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a ScanNet25k-layout dataset (data make --layout scannet25k)")
@@ -70,11 +97,15 @@ def main() -> None:
         import ray
 
         ray.shutdown()
+    one = one_thread_seconds(args.data, work, pools)
+    rows["workers_1_one_thread"] = {"seconds": one, "instances_per_s": n_det / one}
     n_pools = len(list(pools.glob("*.npz")))
     predict(args.data, work / "workers_1.csv", pool_cache=pools, progress=False)  # a rerun: nothing to do
     rebuilt = len(list(pools.glob("*.npz"))) - n_pools
     ref = (work / "workers_1.csv").read_text()
-    same = {name: (work / f"{name}.csv").read_text() == ref for name in rows if name != "workers_1"}
+    same = {name: (work / f"{name}.csv").read_text() == ref for name in rows
+            if name not in ("workers_1", "workers_1_one_thread")}
+    same["workers_1_one_thread"] = (work / "one_thread.csv").read_text() == ref
     t = time.perf_counter()
     predict(args.data, work / "frame0_warm.csv", pool_cache=pools, progress=False, limit=1)
     frame0 = time.perf_counter() - t  # the first frame's work in a warm process
@@ -85,6 +116,9 @@ def main() -> None:
     result = {
         "instances_per_s": {k: round(v["instances_per_s"], 3) for k, v in rows.items()},
         "speedup": {k: round(v["instances_per_s"] / base, 3) for k, v in rows.items() if k != "workers_1"},
+        # parallel efficiency: 2 workers against one worker held to one thread, as each of them is
+        "speedup_vs_one_thread": {k: round(rows[k]["instances_per_s"] / rows["workers_1_one_thread"]["instances_per_s"],
+                                           3) for k in rows if k.endswith("_2")},
         "startup_s": round(warm, 2), "startup_cold_s": round(cold, 2), "first_frame_fresh_s": round(fresh, 2),
         "first_frame_warm_s": round(frame0, 2),
         "per_instance_ms_median": round(1e3 / base, 1),  # one worker's wall time per instance

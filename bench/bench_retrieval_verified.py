@@ -13,8 +13,9 @@ frames: category-gated retrieval of the ``max(--ks)`` best CADs (the category is
 featurisation), and, as the baseline, the true CAD aligned. For each K the chosen CAD is the best
 verified among the first K (K = 1 is image-only retrieval: the top CAD). Reported per split:
 ``image_only`` {top1_same_category, inst_acc}, ``verified`` {K: {top1_same_category, inst_acc,
-median_ms}}, ``gt_cad`` {inst_acc}; top1_same_category: the chosen CAD is the instance's own CAD;
-inst_acc: alignment accuracy (%, 10 cm / 20 deg / 20 %, symmetry-aware) of the chosen CAD's pose
+median_ms, true_cad_in_top_k}}, ``gt_cad`` {inst_acc}; top1_same_category: the chosen CAD is the instance's own CAD;
+true_cad_in_top_k: the instance's own CAD is among the K candidates (what a perfect
+choice would reach); inst_acc: alignment accuracy (%, 20 cm / 20 deg / 20 %, symmetry-aware) of the chosen CAD's pose
 against the annotation; median_ms: retrieval + alignment of K candidates per instance, render pools
 excluded (built once per CAD, offline). Prints a table, writes bench/results/retrieval_verified.json
 (one entry per split name; an existing file's other splits are kept).
@@ -44,7 +45,24 @@ from sufleca.types import Observation
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path) -> dict:
+VERIFY_TERMS = ("total", "score", "depth_agreement", "silhouette", "coverage", "free_space")
+
+
+def dump_rows(rows: list[dict], path: Path) -> None:
+    """One JSON line per instance: per candidate its retrieval score, verification terms, fit
+    score, whether it is the true CAD and whether its pose is correct (to study choice rules)."""
+    acc = AccuracyConfig()
+    with open(path, "w") as f:
+        for r in rows:
+            n = len(r["cands"])
+            correct = pose_errors(r["poses"], [r["gt"]] * n, [r["sym"]] * n, acc).correct(acc) if n else []
+            f.write(json.dumps({"cands": r["cands"], "true": [c == r["cad"] for c in r["cands"]],
+                                "correct": [bool(c) for c in correct], "ret_scores": r["ret_scores"],
+                                "terms": r["terms"], "fit": r["fit"], "choice_score": r["scores"],
+                                "gt_cad_correct": r["gt_correct"]}, default=float) + "\n")
+
+
+def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dump: Path | None = None) -> dict:
     root = root.resolve()
     ds = FrameDataset(root)
     cats: dict[str, str] = {}
@@ -78,7 +96,10 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path) -> 
             # every candidate's total includes the shared lifting + featurisation once
             shared = results[0].timings_ms.get("featurize", 0.0) if results else 0.0
             own = [max(tt - shared, 0.0) for tt in totals]
-            rows.append({"gt": o.T_cam_from_cad, "sym": o.symmetry, "cad": Path(o.mesh_file).stem,
+            ver = [r.diagnostics.get("verification") or {} for r in results]
+            rows.append({"terms": [{k: v.get(k) for k in VERIFY_TERMS} for v in ver],
+                         "ret_scores": [h.score for h in hits], "fit": [r.fit_score for r in results],
+                         "gt": o.T_cam_from_cad, "sym": o.symmetry, "cad": Path(o.mesh_file).stem,
                          "cands": [h.cad_id for h in hits], "scores": [candidate_score(r) for r in results],
                          "poses": [r.T_cam_from_cad if r.ok else None for r in results],
                          "gt_pose": gt_res.T_cam_from_cad if gt_res.ok else None,
@@ -99,11 +120,19 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path) -> 
             poses.append(r["poses"][j] if r["poses"] else None)
             ms.append(r["t_ret"] + r["shared"] + sum(r["own"][:k]))
         entry = {"top1_same_category": round(float(np.mean(chosen)), 4), "inst_acc": accuracy(poses),
-                 "median_ms": round(statistics.median(ms), 1)}
+                 "median_ms": round(statistics.median(ms), 1),
+                 # the true CAD among the K candidates: what a perfect choice among them would reach
+                 "true_cad_in_top_k": round(float(np.mean([r["cad"] in r["cands"][:k] for r in rows])), 4)}
         out["verified"][str(k)] = entry
         if k == 1:
             out["image_only"] = {"top1_same_category": entry["top1_same_category"], "inst_acc": entry["inst_acc"]}
     out["gt_cad"] = {"inst_acc": accuracy([r["gt_pose"] for r in rows])}
+    if dump is not None:
+        gt_ok = pose_errors([r["gt_pose"] for r in rows], [r["gt"] for r in rows], [r["sym"] for r in rows],
+                            acc).correct(acc)
+        for r, ok in zip(rows, gt_ok):
+            r["gt_correct"] = bool(ok)
+        dump_rows(rows, dump)
     out.update({"n_instances": len(rows), "frames": n, "n_cads": index.n_cads, "index_build_s": round(build_s, 1),
                 "data": root.name, "chance_top1": round(float(np.mean(
                     [1.0 / max(1, sum(1 for c in cats.values() if c == cats[m])) for m in cats])), 4)})
@@ -116,6 +145,8 @@ def main() -> None:
     ap.add_argument("--ks", default="1,2,3,5", help="candidate counts K (1 = image-only)")
     ap.add_argument("--frames", type=int, default=40, help="frames per split (default 40)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "retrieval_verified.json"))
+    ap.add_argument("--dump", default=None, metavar="DIR", help="also write DIR/<split>.jsonl: every candidate's "
+                    "scores and correctness")
     args = ap.parse_args()
     ks = sorted({int(k) for k in args.ks.split(",")} | {1})
     path = Path(args.out)
@@ -123,17 +154,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_rv_") as tmp:
         for spec in args.split:
             name, _, d = spec.partition("=")
-            res = run_split(name, Path(d), ks, args.frames, Path(tmp))
+            dump = None
+            if args.dump:
+                Path(args.dump).mkdir(parents=True, exist_ok=True)
+                dump = Path(args.dump) / f"{name}.jsonl"
+            res = run_split(name, Path(d), ks, args.frames, Path(tmp), dump)
             res["command"] = (f"python bench/bench_retrieval_verified.py --split {name}=../datasets/{Path(d).name} "
                               f"--ks {args.ks} --frames {args.frames}")
             result[name] = res
             print(f"\n{name}: {res['n_instances']} instances, {res['n_cads']} CADs (chance top-1 among the "
                   f"category {res['chance_top1']:.3f}); true CAD: inst_acc {res['gt_cad']['inst_acc']:.1f} %")
-            print(f"{'K':>3} {'top1 same cat':>14} {'inst_acc %':>11} {'x image-only':>13} {'median ms':>10}")
+            print(f"{'K':>3} {'top1 same cat':>14} {'true CAD in K':>14} {'inst_acc %':>11} {'x image-only':>13} "
+                  f"{'median ms':>10}")
             base = res["image_only"]["top1_same_category"]
             for k, e in res["verified"].items():
                 ratio = e["top1_same_category"] / base if base else float("nan")
-                print(f"{k:>3} {e['top1_same_category']:>14.3f} {e['inst_acc']:>11.1f} {ratio:>13.2f} {e['median_ms']:>10.0f}")
+                print(f"{k:>3} {e['top1_same_category']:>14.3f} {e['true_cad_in_top_k']:>14.3f} {e['inst_acc']:>11.1f} "
+                      f"{ratio:>13.2f} {e['median_ms']:>10.0f}")
             path.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {path}")
 
