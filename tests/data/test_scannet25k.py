@@ -15,7 +15,7 @@ from sufleca.errors import InputError
 from sufleca.eval.scan2cad import read_annotations
 from sufleca.geometry.transforms import compose
 from sufleca.predict import COLUMNS, frame_rows, predict
-from sufleca.types import AlignmentResult
+from sufleca.types import AlignmentResult, Transform9D
 
 
 @pytest.fixture(scope="module")
@@ -56,10 +56,12 @@ def test_export_reads_back(export):
 
 
 class _OracleAligner:
-    """Returns the true camera-frame pose of each mask (from the source frames)."""
+    """Returns the true camera-frame pose of each mask (from the source frames); the objects whose
+    mesh file is in ``wrong`` come 2 m off along the camera's x axis."""
 
-    def __init__(self, frames):
+    def __init__(self, frames, wrong=frozenset()):
         self.frames = list(frames)
+        self.wrong = wrong
 
     def align_many(self, image, depth, camera, masks, cads, scores):
         out = []
@@ -67,7 +69,10 @@ class _OracleAligner:
             for f in self.frames:
                 for o in f.objects:
                     if f.masks.shape == m.shape and np.array_equal(f.masks == o.instance_id, m):
-                        out.append(AlignmentResult("ok", o.T_cam_from_cad, fit_score=1.0))
+                        T = o.T_cam_from_cad
+                        if o.mesh_file in self.wrong:
+                            T = Transform9D(T.R, T.t + np.array([2.0, 0.0, 0.0]), T.s)
+                        out.append(AlignmentResult("ok", T, fit_score=1.0))
         assert len(out) == len(masks)
         return out
 
@@ -209,6 +214,16 @@ def test_eval_scenes_reads_the_predict_csv(export, tmp_path, capsys):
     ev = _json.loads((tmp_path / "ev" / "eval_scenes.json").read_text())
     n_gt = len(read_annotations(root / "full_annotations.json"))
     assert ev["n_gt"] == n_gt and ev["inst_acc"] == pytest.approx(100.0)
+    # every other object 2 m off in all its frames: the scene-level accuracy is the share of the others
+    objects = sorted({o.mesh_file for f in frames for o in f.objects})
+    wrong = frozenset(objects[::2])
+    rows = [r for ref in data.frames for r in frame_rows(data, ref, _OracleAligner(frames, wrong))]
+    _write_atomic(tmp_path / "half.csv", rows, header=True)
+    assert main(["eval", "scenes", "--annotations", str(root / "full_annotations.json"), "--predictions",
+                 str(tmp_path / "half.csv"), "--out", str(tmp_path / "ev2")]) == 0
+    ev = _json.loads((tmp_path / "ev2" / "eval_scenes.json").read_text())
+    assert len(objects) == n_gt and 0 < len(wrong) < n_gt
+    assert ev["inst_acc"] == pytest.approx(100.0 * (n_gt - len(wrong)) / n_gt)
 
 
 @pytest.mark.slow
