@@ -322,7 +322,7 @@ class RenderCompareConfig(ConfigBase):
 VERIFY_MODES = ("render", "points")
 # Verified retrieval (retrieval/verified.py): how many retrieved CADs are aligned, the best verified
 # one kept; chosen on the val split with bench/bench_retrieval_verified.py (docs/method.md).
-DEFAULT_VERIFY_TOP = 5
+DEFAULT_VERIFY_TOP = 8
 
 
 @dataclasses.dataclass(frozen=True)

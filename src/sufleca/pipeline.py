@@ -119,9 +119,12 @@ class _Observed:
     timer: _Timer
 
     def copy(self) -> _Observed:
-        """The same observation with its own diagnostics and timer (one per candidate CAD)."""
+        """The same observation with its own diagnostics and timer (one per candidate CAD): the
+        candidate's total is the shared observation's stage times plus its own, never the time
+        spent on the candidates before it."""
         t = _Timer()
-        t.ms, t._t0, t._start = dict(self.timer.ms), time.perf_counter(), self.timer._start
+        now = time.perf_counter()
+        t.ms, t._t0, t._start = dict(self.timer.ms), now, now - sum(self.timer.ms.values()) / 1e3
         return dataclasses.replace(self, diag=dict(self.diag), timer=t)
 
 

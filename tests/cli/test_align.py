@@ -105,7 +105,7 @@ def test_align_with_index_retrieves_then_aligns(inputs, tmp_path):
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "o" / "result.json").read_text())
     assert {h["cad_id"] for h in data["retrieval"]} == {"chair/a", "chair/b"}
-    chosen = [c for c in data["candidates"] if c["chosen"]]  # the default --verify-top (5) aligns both CADs
+    chosen = [c for c in data["candidates"] if c["chosen"]]  # the default --verify-top (8) aligns both CADs
     assert data["cad"] == (chosen[0]["mesh_path"] if chosen else data["retrieval"][0]["mesh_path"])
     missing = run_cli("align", *base_args(inputs, **{"--cad": None}), "--out", tmp_path / "o2")
     assert missing.returncode == 2 and "--index" in missing.stderr

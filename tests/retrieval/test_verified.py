@@ -84,3 +84,27 @@ def test_verify_top_1_is_retrieval_then_alignment_of_the_top_cad(case, tmp_path)
                   "--intrinsics", case / "K.json", "--index", case / "index", "--verify-top", "0",
                   "--out", tmp_path / "bad")
     assert bad.returncode == 2 and "--verify-top" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_candidate_times_are_each_their_own(case):
+    """Each candidate's total is the shared observation plus its own stages: the totals less the
+    shared part add up to the call's wall time, not to a running sum of the candidates before."""
+    import time
+
+    from sufleca.io import read_depth, read_image, read_mask
+    from sufleca.pipeline import Aligner
+    from sufleca.types import Observation
+
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    obs = Observation(read_image(case / "rgb.png"), read_depth(case / "depth.png"), read_mask(case / "mask.png"), cam)
+    aligner = Aligner(pool_cache=case / "pools")
+    meshes = [case / "lib" / "cabinet" / f"s{s}.ply" for s in (TRUE, *OTHERS)]
+    aligner.align_candidates(obs, meshes)  # pools built, caches warm
+    t = time.perf_counter()
+    results, _ = aligner.align_candidates(obs, meshes)
+    wall = (time.perf_counter() - t) * 1e3
+    shared = results[0].timings_ms["featurize"]
+    own = [r.timings_ms["total"] - shared for r in results]
+    assert all(o > 0 for o in own)
+    assert shared + sum(own) <= wall + 1.0  # a running total would count the first candidate three times
+    assert shared + sum(own) > 0.5 * wall
