@@ -83,7 +83,8 @@ def test_the_scene_is_drawn_and_a_click_hides_a_cad(live):
     browser.click_checkbox("show CAD 0:bathtub")
     assert wait_for(lambda: handle.toggles[name].value is True)
     again = browser.wait_for_change(hidden)
-    assert mean_abs_diff(shown, again) < 0.5 * diff  # back to what it was
+    back = mean_abs_diff(shown, again)
+    assert back < 0.5 * diff, f"shown again, the canvas differs by {back:.2f} from the first shot (hidden: {diff:.2f})"
     assert pink_pixels(again) > 0.8 * pink_pixels(shown)
 
 

@@ -30,6 +30,8 @@ QUIET_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", 
 # WebGL without a GPU: ANGLE on SwiftShader, opted into explicitly (Chromium no longer falls back to it
 # silently and shows a warning when it does).
 WEBGL_FLAGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+# Two shots of a canvas that has stopped changing differ by less than this (mean grey levels).
+STILL = 0.05
 INSTALL = "apt-get install chromium chromium-driver, and pip install selenium (the dev extra)"
 
 # The canvas ``c`` with the largest drawing buffer (the WebGL view; a page may hold empty ones laid
@@ -144,20 +146,27 @@ class Browser:
 
     def wait_for_scene(self, timeout: float = 60.0, min_variance: float = 20.0, settle: float = 1.0) -> np.ndarray:
         """Wait until the 3D view shows something (grey-level variance above ``min_variance``) and
-        has stopped changing (two shots ``settle`` seconds apart differ by under 1 grey level on
-        average); returns the last shot of the canvas. InputError after ``timeout`` seconds."""
+        has stopped changing (``settled``); returns the last shot of the canvas. InputError after
+        ``timeout`` seconds."""
         end = time.monotonic() + timeout
-        last: np.ndarray | None = None
         while time.monotonic() < end:
             shot = self.canvas()
             if image_variance(shot) > min_variance:
-                if last is not None and last.shape == shot.shape and np.abs(
-                        last.astype(np.int16) - shot.astype(np.int16)).mean() < 1.0:
-                    return shot
-                last = shot
+                return self.settled(shot, end, settle)
             time.sleep(settle)
         raise InputError(f"the 3D view showed nothing for {timeout:.0f} s (grey-level variance stayed under "
                          f"{min_variance:g})")
+
+    def settled(self, shot: np.ndarray, end: float, settle: float = 0.5) -> np.ndarray:
+        """Shots ``settle`` seconds apart from ``shot`` on, until two in a row differ by under
+        ``STILL`` grey levels on average (a scene still loading, or a frame half drawn, changes
+        more) or the clock passes ``end`` (``time.monotonic()``); returns the last."""
+        while True:
+            time.sleep(settle)
+            new = self.canvas()
+            if (new.shape == shot.shape and mean_abs_diff(new, shot) < STILL) or time.monotonic() >= end:
+                return new
+            shot = new
 
     def wait_for_change(self, before: np.ndarray, timeout: float = 20.0, min_change: float = 0.5,
                         settle: float = 0.5) -> np.ndarray:
@@ -167,11 +176,9 @@ class Browser:
         shot = before
         while time.monotonic() < end:
             time.sleep(settle)
-            new = self.canvas()
-            if new.shape == before.shape and mean_abs_diff(new, before) >= min_change:
-                time.sleep(settle)
-                return self.canvas()
-            shot = new
+            shot = self.canvas()
+            if shot.shape == before.shape and mean_abs_diff(shot, before) >= min_change:
+                return self.settled(shot, end, settle)
         return shot
 
     def click_checkbox(self, label: str) -> None:
