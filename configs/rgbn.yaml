@@ -28,7 +28,7 @@ model:
   inputs: rgbn
 object_renders: 16000
 symmetry_curriculum: [[0.15, 4], [0.3, 2]]
-epochs: 10  # 13 for the shipped rgb model; 10 rgbn epochs take about the same time here (~75 min) as its 13
+epochs: 10  # 13 for the shipped rgb model; 10 rgbn epochs take about as long here (README, The rgbn model)
 batch_size: 32
 lr_start: 1.0e-6
 lr_peak: 2.0e-3
