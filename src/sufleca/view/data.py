@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..io import read_image
 from ..types import Camera
 from ..viz import PALETTE
 
@@ -217,16 +218,8 @@ def _read_json(path: Path) -> Any:
 
 
 def read_png(path: Path) -> np.ndarray | None:
-    """An (H,W,3) uint8 image, or None when the file is missing."""
-    if not path.is_file():
-        return None
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the image ({exc})") from None
+    """An (H,W,3) uint8 image (``io.read_image``), or None when the file is missing."""
+    return read_image(path) if path.is_file() else None
 
 
 def _finite(x: Any) -> float | None:
