@@ -6,6 +6,7 @@ installs them); under CI (``CI`` set) a missing browser is a failure, not a skip
 """
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -55,8 +56,6 @@ def pink_pixels(image: np.ndarray) -> int:
 
 
 def wait_for(predicate, timeout: float = 15.0) -> bool:
-    import time
-
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if predicate():
@@ -67,11 +66,19 @@ def wait_for(predicate, timeout: float = 15.0) -> bool:
 
 def test_the_scene_is_drawn_and_a_click_hides_a_cad(live):
     handle, browser = live
-    shown = browser.wait_for_scene(timeout=90)
+    first = browser.wait_for_scene(timeout=90)
+    assert image_variance(first) > BLANK_VARIANCE
+    name = "/cads/0"
+    # one hide-and-show round first: what the page loads late (the frustum's image) and the first
+    # click's own changes are then in every shot compared below
+    browser.click_checkbox("show CAD 0:bathtub")
+    assert wait_for(lambda: handle.toggles[name].value is False)
+    browser.click_checkbox("show CAD 0:bathtub")
+    assert wait_for(lambda: handle.toggles[name].value is True)
+    shown = browser.settled(browser.wait_for_change(browser.canvas(), timeout=5), time.monotonic() + 20)
     assert image_variance(shown) > BLANK_VARIANCE
     assert pink_pixels(shown) > 500  # the bathtub, CAD 0, is in view
 
-    name = "/cads/0"
     browser.click_checkbox("show CAD 0:bathtub")
     assert wait_for(lambda: handle.toggles[name].value is False), "the click did not reach the server"
     assert handle.cads[name].visible is False
