@@ -1,4 +1,6 @@
 import json
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -103,3 +105,74 @@ def test_torch_file_errors_are_one_line(tmp_path):
     with pytest.raises(InputError) as exc:
         load_torch_file(tmp_path / "text.pt", "model file")
     assert "\n" not in str(exc.value) and "text.pt" in str(exc.value)
+
+
+@pytest.mark.parametrize("K, needle", [
+    ([[500, 2.5, 320], [0, 500, 240], [0, 0, 1]], r"K\[0\]\[1\] \(skew\) = 2\.5"),
+    ([[500, 0, 320], [0.5, 500, 240], [0, 0, 1]], r"K\[1\]\[0\] = 0\.5"),
+    ([[500, 0, 320], [0, 500, 240], [0, 0, 2]], r"K last row = \(0, 0, 2\)"),
+    ([[500, 0, 320], [0, 500, 240], [0, 0, 0]], r"K last row = \(0, 0, 0\)"),
+    ([[500, 0, 320], [0, 500, 240], [1e-3, 0, 1]], r"K last row = \(0\.001, 0, 1\)"),
+])
+def test_intrinsics_file_with_skew_or_a_scaled_K_names_the_file(tmp_path, K, needle):
+    (tmp_path / "skewed.json").write_text(json.dumps({"K": K}))
+    with pytest.raises(InputError, match=f"intrinsics: .*skewed\\.json: {needle}") as info:
+        parse_intrinsics(str(tmp_path / "skewed.json"), 640, 480)
+    assert "\n" not in str(info.value)
+
+
+def test_intrinsics_file_K_keeps_the_camera_checks_and_names_the_file(tmp_path):
+    (tmp_path / "k.json").write_text(json.dumps({"K": [[500, 1e-5, 320], [0, 500, 240], [0, 0, 1 + 1e-12]]}))
+    assert parse_intrinsics(str(tmp_path / "k.json"), 640, 480).K[0, 1] == 0  # rounding-level skew is zero
+    (tmp_path / "far.json").write_text(json.dumps({"K": [[500, 0, 900], [0, 500, 240], [0, 0, 1]]}))
+    with pytest.raises(InputError, match=r"intrinsics: .*far\.json: principal point .* outside"):
+        parse_intrinsics(str(tmp_path / "far.json"), 640, 480)
+
+
+def test_saved_pools_indexes_and_json_get_the_mode_open_gives(tmp_path):
+    """A render pool, a pool index and ``write_json_atomic``'s JSON get 0o666 & ~umask, as ``open()``
+    would give, not mkstemp's 0o600 (pools live on shared filesystems)."""
+    from sufleca.cli.pool import _write_index
+    from sufleca.io import write_json_atomic
+    from sufleca.pool import PoolKey, RenderPool, load_pool, save_pool
+
+    pool = RenderPool(PoolKey("w", 48, "v", "m"), np.zeros((1, 2, 4), np.float32), np.array([2], np.int32),
+                      np.zeros((1, 3, 3), np.float32), np.zeros((1, 3, 4), np.float32), np.array([3], np.int32),
+                      np.eye(4)[None])
+    for umask, want in ((0o022, 0o644), (0o077, 0o600), (0o002, 0o664)):
+        old = os.umask(umask)
+        try:
+            d = tmp_path / f"u{umask:o}"
+            d.mkdir()
+            files = [save_pool(pool, d / "p.npz"), write_json_atomic(d / "r.json", {"a": 1}), _write_index(d, {})]
+        finally:
+            os.umask(old)
+        for p in files:
+            assert stat.S_IMODE(p.stat().st_mode) == want, (p.name, oct(umask))
+        assert load_pool(d / "p.npz").key == pool.key
+        assert sorted(q.name for q in d.iterdir()) == ["index.json", "p.npz", "r.json"]
+
+
+def test_atomic_write_mode_and_umask_read_without_change(tmp_path):
+    from sufleca.io import atomic_write, process_umask
+
+    old = os.umask(0o027)
+    try:
+        assert process_umask() == 0o027 and process_umask() == 0o027  # reading leaves it as it was
+        with atomic_write(tmp_path / "t.txt", "w") as f:
+            f.write("ok\n")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "t.txt").stat().st_mode) == 0o640
+    assert (tmp_path / "t.txt").read_text() == "ok\n"
+
+
+def test_atomic_write_failure_leaves_the_old_file(tmp_path):
+    from sufleca.io import atomic_write
+
+    target = tmp_path / "f.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError), atomic_write(target) as f:
+        f.write(b"partial")
+        raise RuntimeError("interrupted")
+    assert target.read_bytes() == b"old" and [q.name for q in tmp_path.iterdir()] == ["f.bin"]

@@ -2,12 +2,16 @@
 instance give the same pools, index and predictions."""
 
 import csv
+import signal
+import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import trimesh
 
+from processes import alive, descendants, kill_tree, wait_until
 from sufleca.errors import InputError
 from sufleca.models.registry import resolve_device
 from sufleca.parallel import run_tasks, start_ray
@@ -139,3 +143,47 @@ def test_predict_on_ray_equals_one_worker(ray_local, tmp_path):
             return list(csv.reader(fh))
 
     assert rows(tmp_path / "ray.csv") == rows(tmp_path / "one.csv")
+
+
+_SLEEPER = """
+import sys, time
+from sufleca.parallel import run_tasks
+for _ in run_tasks(time.sleep, [60.0] * 4, workers=2):
+    pass
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
+def test_workers_die_with_their_parent(sig):
+    """A parent killed (even by SIGKILL) while its workers run tasks leaves no process behind: the
+    workers watch their parent (pool build, index build and predict run through run_tasks)."""
+    proc = subprocess.Popen([sys.executable, "-c", _SLEEPER], start_new_session=True)
+    below: set[int] = set()
+    try:
+        assert wait_until(lambda: len(descendants(proc.pid)) >= 2, 60)
+        time.sleep(1.0)  # the workers have started their tasks
+        below = descendants(proc.pid)
+        proc.send_signal(sig)
+        proc.wait(30)
+        assert wait_until(lambda: not any(alive(p) for p in below), 10), [p for p in below if alive(p)]
+    finally:
+        proc.kill()
+        kill_tree(below)
+
+
+@pytest.mark.slow
+def test_a_killed_data_make_leaves_no_worker(tmp_path):
+    cmd = [sys.executable, "-m", "sufleca", "data", "make", "--split", "test", "--n", "8", "--workers", "2",
+           "--out", str(tmp_path / "d")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    below: set[int] = set()
+    try:
+        assert wait_until(lambda: len(descendants(proc.pid)) >= 2, 60)
+        time.sleep(2.0)
+        below = descendants(proc.pid)
+        proc.kill()
+        proc.wait(30)
+        assert wait_until(lambda: not any(alive(p) for p in below), 10), [p for p in below if alive(p)]
+    finally:
+        proc.kill()
+        kill_tree(below)

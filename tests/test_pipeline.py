@@ -234,3 +234,46 @@ def test_upright_prior_adds_upright_hypotheses(scene, aligner_factory):
     assert all(h["tilt_deg"] is not None for h in ver["hypotheses"])
     assert any(h["upright"] for h in ver["hypotheses"]) or all(h["tilt_deg"] <= 1.0 for h in ver["hypotheses"])
     assert tilt_deg(res.T_cam_from_cad, mesh.up, up_true) < 3.0
+
+
+def _upscaled(scene, k=4):
+    """The scene's frame k times larger (each pixel a k x k block) with its camera."""
+    _, cam, _, out = scene
+    big = [np.repeat(np.repeat(a, k, axis=0), k, axis=1) for a in (out.rgb, out.depth, out.instance == 1)]
+    return Observation(*big, cam.resized(cam.width * k, cam.height * k))
+
+
+@pytest.mark.parametrize("budget", [640 * 480, 1000 * 750])
+def test_a_frame_beyond_the_pixel_budget_aligns_at_a_reduced_resolution(scene, aligner_factory, budget):
+    """4x upscaled beyond the budget: aligned at the budget's resolution (640x480 is the original
+    itself, 1000x750 a non-integer factor), to the pose of the original frame, with the note."""
+    mesh, _, T, _ = scene
+    ref = aligner_factory().align(_obs(scene), mesh)
+    res = aligner_factory(max_pixels=budget).align(_upscaled(scene), mesh)
+    assert res.status == "ok", res.message
+    size = [640, 480] if budget == 640 * 480 else [1000, 750]
+    assert res.diagnostics["resized"] == {"from": [2560, 1920], "to": size, "max_pixels": budget}
+    assert json.loads(res.to_json())["diagnostics"]["resized"]["to"] == size
+    err = pose_errors(res.T_cam_from_cad, ref.T_cam_from_cad, "__SYM_NONE")
+    assert err.translation_m[0] < 0.02 and err.rotation_deg[0] < 2 and err.scale_pct[0] < 3
+    err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
+    assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
+    if budget == 640 * 480:  # block means and nearest pixels give back the original frame exactly
+        np.testing.assert_allclose(res.T_cam_from_cad.matrix(), ref.T_cam_from_cad.matrix(), atol=1e-9)
+
+
+def test_a_frame_within_the_pixel_budget_is_untouched(scene, aligner_factory):
+    mesh = scene[0]
+    default = aligner_factory().align(_obs(scene), mesh)
+    unlimited = aligner_factory(max_pixels=0).align(_obs(scene), mesh)
+    np.testing.assert_array_equal(default.T_cam_from_cad.matrix(), unlimited.T_cam_from_cad.matrix())
+    assert default.fit_score == unlimited.fit_score and "resized" not in default.diagnostics
+
+
+def test_align_many_and_align_candidates_keep_the_budget(scene, aligner_factory):
+    mesh, cam, _, out = scene
+    al = aligner_factory(max_pixels=320 * 240)
+    note = {"from": [640, 480], "to": [320, 240], "max_pixels": 320 * 240}
+    many = al.align_many(out.rgb, out.depth, cam, [out.instance == 1], [mesh])
+    candidates, _ = al.align_candidates(_obs(scene), [mesh])
+    assert many[0].diagnostics["resized"] == candidates[0].diagnostics["resized"] == note

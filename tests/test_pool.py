@@ -317,3 +317,29 @@ def test_rgbn_model_pools_are_keyed_apart_and_read_the_render_depth(tmp_path):
         assert np.abs(flat.select_desc - built.select_desc).max() > 1e-3
     finally:
         renderer.release()
+
+
+def test_a_killed_save_leaves_a_temporary_the_next_cache_removes(tmp_path):
+    """Pool files are written as .<name>.<random>.<pid>.tmp then renamed; a cache opened on the folder
+    removes those of dead processes once they are an hour old (the folder may be shared by machines)."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from sufleca.io import atomic_write
+    from sufleca.models.random_features import RandomProjectionFeaturizer
+    from sufleca.pool import PoolCache
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    with atomic_write(tmp_path / "x.npz") as fh:  # the temporary's name carries this process's id
+        names = [p.name for p in tmp_path.iterdir()]
+        fh.write(b"x")
+    assert len(names) == 1 and names[0].startswith(".x.npz.") and names[0].endswith(f".{os.getpid()}.tmp")
+    old, young = tmp_path / f".a.npz.k2j4.{dead}.tmp", tmp_path / f".b.npz.k2j4.{dead}.tmp"
+    for p in (old, young):
+        p.write_bytes(b"half a pool")
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    PoolCache(tmp_path, RandomProjectionFeaturizer())
+    assert not old.exists() and young.exists() and (tmp_path / "x.npz").exists()

@@ -82,3 +82,27 @@ def test_result_json_is_strict_even_with_infinite_diagnostics():
     assert data["diagnostics"]["verify"] == [{"agreement": None, "view": 2}]
     assert "matrix" not in data["diagnostics"]  # arrays stay in memory (lifted points, inliers)
     assert data["uncertainty"] is None
+
+
+def test_camera_from_K_refuses_what_it_cannot_represent():
+    K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    cam = Camera.from_K(K, 640, 480)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (500, 510, 320, 240)
+    assert Camera.from_K(K + [[0, 4e-4, 0], [4e-4, 0, 0], [0, 0, 1e-10]], 640, 480) == cam  # within tolerance
+    bad = {(0, 1): (1.0, r"intrinsics: K\[0\]\[1\] \(skew\) = 1, but only zero skew"),
+           (1, 0): (0.01, r"intrinsics: K\[1\]\[0\] = 0\.01, must be 0"),
+           (2, 2): (2.0, r"intrinsics: K last row = \(0, 0, 2\)"),
+           (2, 0): (1e-6, r"intrinsics: K last row = \(1e-06, 0, 1\)")}
+    for (i, j), (value, needle) in bad.items():
+        Kb = K.copy()
+        Kb[i, j] = value
+        with pytest.raises(InputError, match=needle):
+            Camera.from_K(Kb, 640, 480)
+    Kb = K.copy()
+    Kb[2, 2] = 0
+    with pytest.raises(InputError, match=r"intrinsics: cam\.txt: K last row = \(0, 0, 0\)"):
+        Camera.from_K(Kb, 640, 480, source="cam.txt")
+    with pytest.raises(InputError, match=r"intrinsics: cam\.txt: focal lengths"):
+        Camera.from_K(K * [[-1], [1], [1]], 640, 480, source="cam.txt")
+    with pytest.raises(InputError, match=r"intrinsics: cam\.txt: K: contains NaN"):
+        Camera.from_K(K * np.nan, 640, 480, source="cam.txt")

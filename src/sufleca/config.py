@@ -399,8 +399,13 @@ class AlignerConfig(ConfigBase):
     pool: PoolConfig = dataclasses.field(default_factory=PoolConfig)
     verify: VerifyConfig = dataclasses.field(default_factory=VerifyConfig)
     n_source_points: int = 1024  # at most this many source points of the chosen view enter matching
+    # pixel budget: a larger frame is aligned at a reduced resolution (geometry.resize; 2000x1500 for
+    # 8000x6000); 0 or None = no limit. 3 MP leaves 640x480, 1296x968 and 1920x1440 frames untouched.
+    max_pixels: int | None = 3_000_000
 
     def __post_init__(self) -> None:
         n = type(self).__name__
         _check(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
+        _check(self.max_pixels is None or (isinstance(self.max_pixels, int) and self.max_pixels >= 0), n,
+               "max_pixels", self.max_pixels, "must be an integer >= 0, or None (0 or None: no limit)")
 

@@ -5,10 +5,13 @@ Every reader raises ``InputError`` with one line naming the file (or the value) 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -124,7 +127,8 @@ def read_mask(path: str | Path, instance: int | None = None) -> np.ndarray:
 def parse_intrinsics(spec: str, width: int, height: int) -> Camera:
     """``fx,fy,cx,cy`` or a JSON file with fx, fy, cx, cy (or a 3x3 "K"), for a width x height image.
 
-    A JSON file may also give "width"/"height"; they must match the image.
+    A JSON file may also give "width"/"height"; they must match the image. A K with skew or a last
+    row other than (0, 0, 1) is refused (``Camera.from_K``), naming the file.
     """
     p = Path(spec)
     if p.suffix.lower() == ".json" or p.is_file():
@@ -143,7 +147,7 @@ def parse_intrinsics(spec: str, width: int, height: int) -> Camera:
             K = np.asarray(data["K"], dtype=np.float64)
             if K.shape != (3, 3):
                 raise InputError(f"intrinsics: {p} field K must be 3x3, got shape {K.shape}")
-            return Camera.from_K(K, width, height)
+            return Camera.from_K(K, width, height, source=str(p))
         missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
         if missing:
             raise InputError(f"intrinsics: {p} lacks field(s) {', '.join(missing)}")
@@ -177,6 +181,50 @@ def read_mapping_file(path: str | Path, what: str) -> dict:
     if not isinstance(data, dict):
         raise InputError(f"{what}: {p} must hold a mapping")
     return data
+
+
+def process_umask() -> int:
+    """The process's file-mode creation mask (e.g. ``0o022``), left unchanged.
+
+    Linux reports it in ``/proc/self/status``; elsewhere it is read by setting it to 0 and restoring
+    it at once (``os.umask`` has no read-only form; a file another thread creates in between
+    would get mode 0o666)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path, mode: str = "wb", *, fsync: bool = False) -> Iterator[IO]:
+    """A file object (``mode`` "wb" or "w", UTF-8) writing a temporary sibling of ``path``, renamed
+    over ``path`` when the block ends without error and removed when it raises: a reader sees the
+    old file or the new one, never a partial one. ``fsync``: flush the data to disk before the rename.
+
+    The file gets the mode a plain ``open()`` gives (``0o666 & ~umask``), not ``tempfile.mkstemp``'s
+    0o600: outputs such as render pools live on shared filesystems and must be readable by others.
+    The parent folder must exist."""
+    p = Path(path)
+    # .<name>.<random>.<pid>.tmp: resume.remove_stale_temporaries knows whose it is
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=f".{os.getpid()}.tmp")
+    try:
+        with os.fdopen(fd, mode, encoding=None if "b" in mode else "utf-8") as f:
+            os.fchmod(f.fileno(), 0o666 & ~process_umask())
+            yield f
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 2, nan_to_null: bool = True) -> Path:
@@ -218,3 +266,49 @@ def load_torch_file(path: str | Path, what: str) -> object:
     # KeyError, UnpicklingError, ...): any failure here means the file is not a torch file we can read
     except Exception as exc:  # noqa: BLE001
         raise InputError(f"{what} {p}: cannot read ({type(exc).__name__}: {first_line(exc)})") from None
+
+
+def check_writable_dir(path: str | Path, flag: str) -> Path:
+    """Create the output folder ``path`` (and its parents) when missing and prove it writable by
+    creating and removing a temporary file in it: the check every command makes before any work.
+
+    Raises ``InputError`` in one line naming ``flag``, the path and the reason (a file where a folder
+    should be, a read-only place, ``/proc``). Returns ``path`` as a ``Path``.
+    """
+    p = Path(path)
+    reason = _unwritable_reason(p, named=p)
+    if reason is not None:
+        raise InputError(f"{flag}: cannot write under {p} ({reason})")
+    return p
+
+
+def check_writable_file(path: str | Path, flag: str) -> Path:
+    """Prove the output file ``path`` can be written, before any work: it is not an existing folder
+    and its parent folder exists or can be created and is writable (``check_writable_dir``'s probe;
+    the file itself is not created). Raises ``InputError`` in one line naming ``flag``, the path and
+    the reason. Returns ``path`` as a ``Path``."""
+    p = Path(path)
+    if os.path.isdir(p):
+        raise InputError(f"{flag}: {p} is a folder; give the file to write")
+    reason = _unwritable_reason(p.parent, named=p)
+    if reason is not None:
+        raise InputError(f"{flag}: cannot write {p} ({reason})")
+    return p
+
+
+def _unwritable_reason(folder: Path, named: Path) -> str | None:
+    """Why files cannot be written into ``folder`` (created when missing), or None when they can;
+    ``named``: the path the message names (a file there "is a file", above it "is on the way")."""
+    try:
+        for q in (folder, *folder.parents):
+            if os.path.exists(q):
+                if not os.path.isdir(q):
+                    return "it is a file" if q == named else f"a file is on the way: {q}"
+                break
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".sufleca-write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None

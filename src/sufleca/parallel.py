@@ -13,6 +13,11 @@ one-line message) so that one bad item does not stop the others; anything else p
   handed to whichever actor is free (``ray.util.ActorPool``). Ray is an optional dependency
   (``pip install sufleca[cluster]``); without it the error says so in one line.
 
+Workers die with their parent: each local worker watches the process that started it and exits at
+once when it is gone (killed, even by SIGKILL), and a parent that stops early (an error, Ctrl-C,
+SIGTERM) terminates the workers it started before it returns. Ray actors are owned by the driver
+and end with it (Ray's own fate sharing).
+
 ``task`` and ``init`` must be module-level functions (they are pickled by reference) and items and
 results must pickle. The results never depend on which of the three ran them.
 """
@@ -23,6 +28,8 @@ import argparse
 import concurrent.futures
 import multiprocessing
 import os
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
@@ -46,6 +53,43 @@ def one_thread_per_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
+
+
+PARENT_POLL_S = 0.5  # how often a worker checks that its parent still runs
+
+
+def watch_parent(interval_s: float = PARENT_POLL_S) -> None:
+    """In a worker process: a daemon thread that ends the process (``os._exit``) as soon as the
+    process that started it is gone (its parent id changes when the parent dies, however it dies).
+    Call once, first thing in a worker's initializer."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(interval_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="sufleca-watch-parent", daemon=True).start()
+
+
+def _init_local_worker(init: Callable[..., None] | None, init_args: Sequence[Any]) -> None:
+    watch_parent()
+    if init is not None:
+        init(*init_args)
+
+
+def stop_processes(processes: Iterable[multiprocessing.process.BaseProcess], grace_s: float = 2.0) -> None:
+    """Terminate (SIGTERM), then after ``grace_s`` kill (SIGKILL), the given child processes."""
+    procs = [p for p in processes if p.is_alive()]
+    for p in procs:
+        p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
 
 
 def _guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, str | None]:
@@ -116,16 +160,27 @@ def run_tasks(task: Callable[[Any], Any], items: Iterable[Any], init: Callable[.
         for item in items:
             yield _call_guarded(task, item)
     elif items:
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=ctx,
-                                                    initializer=init, initargs=tuple(init_args)) as ex:
-            futures = [ex.submit(_call_guarded, task, item) for item in items]
-            try:
-                for fut in concurrent.futures.as_completed(futures):
-                    yield fut.result()
-            finally:  # the caller stopped early (an error): do not run what has not started
-                for fut in futures:
-                    fut.cancel()
+        yield from _run_local(task, items, init, init_args, workers)
+
+
+def _run_local(task: Callable[[Any], Any], items: list[Any], init: Callable[..., None] | None,
+               init_args: Sequence[Any], workers: int) -> Iterator[tuple[Any, Any, str | None]]:
+    ctx = multiprocessing.get_context("spawn")
+    before = set(multiprocessing.active_children())
+    ex = concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=ctx,
+                                                initializer=_init_local_worker, initargs=(init, tuple(init_args)))
+    finished = False
+    try:
+        futures = [ex.submit(_call_guarded, task, item) for item in items]
+        for fut in concurrent.futures.as_completed(futures):
+            yield fut.result()
+        finished = True
+    finally:
+        if finished:
+            ex.shutdown(wait=True)
+        else:  # the caller stopped early (an error, Ctrl-C, SIGTERM): nothing more runs, no worker stays
+            ex.shutdown(wait=False, cancel_futures=True)
+            stop_processes(set(multiprocessing.active_children()) - before)
 
 
 def _run_ray(task: Callable[[Any], Any], items: list[Any], init: Callable[..., None] | None,

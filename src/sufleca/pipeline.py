@@ -28,6 +28,7 @@ from .errors import InputError
 from .geometry.cleaning import lift_and_clean
 from .geometry.fit_score import fit_score, pose_covariance
 from .geometry.gravity import estimate_up
+from .geometry.resize import ResizedFrame, resize_frame, size_within_budget
 from .geometry.sampling import even_subsample, fps
 from .geometry.verify import (
     agreement_threshold,
@@ -192,10 +193,12 @@ class Aligner:
         With ``config.pool.crop_margin`` None the whole image is featurised once for all
         instances; otherwise each instance's square crop is featurised. ``up_cam`` (3,): the scene's
         up direction in the camera frame when known (else, with ``verify.render.upright``, it is
-        estimated once from the depth map).
+        estimated once from the depth map). A frame of more than ``config.max_pixels`` pixels is
+        aligned at a reduced resolution (``_within_budget``); the poses need no conversion.
         """
         if len(masks) != len(cads):
             raise InputError(f"align_many: {len(masks)} masks but {len(cads)} CADs")
+        (image, depth, masks, camera), resized = self._within_budget(image, depth, masks, camera)
         scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
         vcfg = self.config.verify
         if up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright and masks:
@@ -215,6 +218,8 @@ class Aligner:
             res = self._align_one(obs, self._mesh(cad), fmap)
             res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + fmap_ms
             res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + fmap_ms
+            if resized is not None:
+                res.diagnostics["resized"] = dict(resized)
             results.append(res)
         return results
 
@@ -223,6 +228,22 @@ class Aligner:
         return self.pools.get(self._mesh(cad))
 
     # ------------------------------------------------------------------ stages
+    def _within_budget(self, image: np.ndarray, depth: np.ndarray, masks: Sequence[np.ndarray],
+                       camera: Camera) -> tuple[ResizedFrame, dict[str, Any] | None]:
+        """The frame at the resolution ``config.max_pixels`` allows (``geometry.resize``) and the
+        diagnostic ``{"from": [W, H], "to": [W', H'], "max_pixels": N}`` that says so; the frame
+        itself and None when it is within the budget (or its arrays disagree with the camera's
+        size or the types ``Observation`` wants: it refuses them in one line)."""
+        W, H = camera.width, camera.height
+        size = size_within_budget(W, H, self.config.max_pixels)
+        image = np.asarray(image)
+        valid = (image.shape == (H, W, 3) and image.dtype == np.uint8 and np.shape(depth) == (H, W)
+                 and all(np.shape(m) == (H, W) for m in masks))
+        if size == (W, H) or not valid:
+            return ResizedFrame(image, depth, list(masks), camera), None
+        frame = resize_frame(image, np.asarray(depth), masks, camera=camera, width=size[0], height=size[1])
+        return frame, {"from": [W, H], "to": list(size), "max_pixels": int(self.config.max_pixels)}
+
     def _mesh(self, cad: CadLike) -> Mesh:
         if isinstance(cad, Mesh):
             return cad
@@ -249,12 +270,18 @@ class Aligner:
         if not cads:
             raise InputError("align_candidates: no candidate CAD")
         obs = observation
+        (image, depth, masks, camera), resized = self._within_budget(obs.image, obs.depth, [obs.mask], obs.camera)
+        if resized is not None:
+            obs = dataclasses.replace(obs, image=image, depth=depth, mask=masks[0], camera=camera)
         vcfg = self.config.verify
         if obs.up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright:
             obs = dataclasses.replace(obs, up_cam=estimate_up(obs.depth, obs.camera))
         seen = self._observe(obs, None)
         results = [seen if isinstance(seen, AlignmentResult) else self._align_observed(seen.copy(), self._mesh(c))
                    for c in cads]
+        if resized is not None:
+            for r in results:
+                r.diagnostics["resized"] = dict(resized)
         best, best_key = None, -math.inf
         for i, r in enumerate(results):
             key = candidate_score(r)

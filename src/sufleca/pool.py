@@ -22,7 +22,6 @@ import functools
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -34,12 +33,15 @@ import torch
 from .config import PoolConfig
 from .errors import InputError, StaleCacheError
 from .geometry.sampling import fps
+from .io import atomic_write
 from .models.base import DenseFeaturizer, crop_padded, sample_feature_map, square_crop_box
 from .render.mesh import Mesh, mesh_hash
 from .render.renderer import Renderer
 from .render.views import view_cameras
+from .resume import remove_stale_temporaries
 from .types import Transform9D
 
+STALE_TEMPORARY_S = 3600.0  # a pool's temporary file older than this, of a dead process, is removed
 POOL_FORMAT_VERSION = 2  # 2: near/far widened where they would clip the object (other units)
 # On disk (few members: each costs a zip entry and a header parse on load): "key" (JSON bytes),
 # "counts" (V,2) int32 (n_select, n_match), "desc" (V, n_sel + n_mat, D) float16 (selection rows
@@ -262,23 +264,16 @@ def save_pool(pool: RenderPool, path: str | os.PathLike) -> Path:
     """Write ``pool`` to ``path`` (uncompressed .npz) atomically; returns the path.
 
     The data goes to a temporary file in the same folder, is flushed to disk, then renamed over
-    ``path``: an interrupted write leaves either the old file or none, never a partial one.
+    ``path``: an interrupted write leaves either the old file or none, never a partial one. The file
+    gets the mode a plain ``open()`` would (``0o666 & ~umask``: 0o644 under umask 0o022), so a pool
+    on a shared filesystem is readable by other users (``io.atomic_write``).
     """
     p = Path(path)
     if p.suffix != ".npz":
         raise InputError(f"render pool file {str(p)!r}: must end in .npz")
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **_pool_arrays(pool))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(p, fsync=True) as f:
+        np.savez(f, **_pool_arrays(pool))
     return p
 
 
@@ -344,6 +339,8 @@ class PoolCache:
     def __init__(self, root: str | os.PathLike, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None,
                  renderer: Renderer | None = None, max_in_memory: int = 32) -> None:
         self.root = Path(root)
+        # what killed builds left (an hour old at least: the folder may be shared by other machines)
+        remove_stale_temporaries(self.root, min_age_s=STALE_TEMPORARY_S)
         self.featurizer = featurizer
         self.cfg = cfg or PoolConfig()
         self._renderer = renderer

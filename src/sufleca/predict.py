@@ -2,28 +2,34 @@
 
 One task per frame: read the frame, align each detection's CAD to its mask, convert the poses to the
 world (scan) frame, and write the frame's rows to ``OUT.parts/<scene>__<frame>.csv`` through a
-temporary file renamed into place. A rerun skips every frame whose part file exists, so a killed
-run loses at most the frames in flight; at the end the parts are merged, sorted by (scene, frame,
-instance), into ``OUT`` (again through a temporary file). Each worker (a local process or a Ray
-actor, ``sufleca.parallel``) loads the model once and keeps its render pools, which live in one
-cache folder shared by the run (on a cluster: a shared filesystem). The rows do not depend on how
-many workers ran them, nor on what ran them.
+temporary file renamed into place (``sufleca.resume``: each part ends with its row count, the
+frame's detection count and a checksum). ``OUT.parts/run.json`` records the settings that make the
+rows (data root, depth, CAD folder, scene filter, model file hash, config hash, retrieval index and
+K, row format); a rerun with other settings is refused in one line (``restart=True`` starts over).
+A rerun redoes every frame whose part is missing or does not verify (one line each), so a killed run
+loses at most the frames in flight; a lock stops a second concurrent run on the same ``OUT``. At
+the end the parts are merged, sorted by (scene, frame, instance), into ``OUT`` (again through a
+temporary file). Each worker (a local process or a Ray actor, ``sufleca.parallel``) loads the model
+once and keeps its render pools, which live in one cache folder shared by the run (on a cluster: a
+shared filesystem). The rows do not depend on how many workers ran them, nor on what ran them.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
+import hashlib
 import math
-import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from .config import DEFAULT_VERIFY_TOP
 from .errors import InputError
+from .resume import RunFolder, write_csv_atomic, write_part
 
+# What a row means; bump when a change of code changes the rows (parts of another format are refused).
+ROW_FORMAT = 2
 COLUMNS = ("id_scan", "frame", "instance", "objectCategory", "alignedModelId", "tx", "ty", "tz", "qw", "qx", "qy",
            "qz", "sx", "sy", "sz", "object_score", "fit_score", "status")
 
@@ -154,17 +160,6 @@ def _retrieve(retrieval: Retrieval, aligner: Any, frame: Any, mask: Any, det: An
     return catid, model_id, pick.result
 
 
-def _write_atomic(path: Path, rows: Sequence[Sequence[str]], header: bool) -> None:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    if header:
-        w.writerow(COLUMNS)
-    w.writerows(rows)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
-
-
 def _run_frame(root: str, depth: str, cad_root: str | None, val_scenes: bool, index: int, parts: str) -> str:
     from .data.scannet25k import ScanNet25k
 
@@ -174,7 +169,7 @@ def _run_frame(root: str, depth: str, cad_root: str | None, val_scenes: bool, in
         _worker["data_key"] = (root, depth, cad_root, val_scenes)
     ref = data.frames[index]
     rows = frame_rows(data, ref, _worker["aligner"], _worker.get("retrieval"))
-    _write_atomic(Path(parts) / part_name(ref.scene, ref.frame), rows, header=False)
+    write_part(Path(parts) / part_name(ref.scene, ref.frame), rows, len(ref.detections))
     return part_name(ref.scene, ref.frame)
 
 
@@ -182,12 +177,51 @@ def _frame_task(item: tuple[str, str, str | None, bool, int, str]) -> str:
     return _run_frame(*item)
 
 
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def model_identity(model: str | None) -> str:
+    """What decides a feature model's outputs, cheaply (no loading): ``sha256:<hex>`` of its model
+    file (``None`` / ``"default"``: the packaged model), else the name given (e.g. ``random``)."""
+    from .models.feature_model import default_model_path
+
+    path = default_model_path() if model is None or model == "default" else Path(model)
+    return f"sha256:{file_sha256(path)}" if path.is_file() else str(model)
+
+
+def run_settings(data: Any, *, model: str | None, config: dict[str, Any] | None, retrieve: str | Path | None,
+                 verify_top: int, retrieve_only_missing: bool) -> dict[str, Any]:
+    """The settings that make a run's rows (``data``: the ``ScanNet25k`` read), as ``run.json``
+    records them: a rerun with any of them changed is refused (module docstring). Not in it: the
+    workers, Ray, the device, the pool cache and the scene / limit selection, which change only
+    which frames run or how fast."""
+    from .config import AlignerConfig
+
+    index = None
+    if retrieve is not None:
+        manifest = Path(retrieve) / "manifest.json"
+        index = {"index": str(Path(retrieve).resolve()), "verify_top": int(verify_top),
+                 "only_missing": bool(retrieve_only_missing),
+                 "manifest_sha256": file_sha256(manifest) if manifest.is_file() else None}
+    return {"row_format": ROW_FORMAT, "columns": list(COLUMNS), "data": str(data.root.resolve()),
+            "depth_folder": data.depth_folder, "cads": str(data.cad_root.resolve()),
+            "scene_list": None if data.scene_list is None else str(data.scene_list.resolve()),
+            "model": model_identity(model), "config_hash": AlignerConfig.from_dict(config or {}).config_hash(),
+            "retrieve": index}
+
+
 def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers: int = 1,
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
             cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
             val_scenes: bool = True, retrieve: str | Path | None = None, verify_top: int = DEFAULT_VERIFY_TOP,
-            retrieve_only_missing: bool = False) -> dict[str, Any]:
+            retrieve_only_missing: bool = False, restart: bool = False) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 
     scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
@@ -195,9 +229,10 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     ``Dataset/scan2cad_val_scenes.json`` when it exists (the authors' rule); retrieve: a retrieval
     index whose verified top-``verify_top`` choice replaces each detection's CAD (with
     ``retrieve_only_missing``: only where the CAD file is missing; ``frame_rows``); workers: local processes, or with
-    ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``).
-    Returns counts: frames done before, done now, rows written. See the module docstring for
-    resume and atomicity.
+    ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``);
+    restart: discard the parts of an earlier run (needed when its settings differ).
+    Returns counts: frames done before, done now, parts redone because they did not verify, rows
+    written. See the module docstring for resume, verification, the lock and atomicity.
     """
     from tqdm import tqdm
 
@@ -205,6 +240,8 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
 
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if verify_top < 1:
+        raise InputError(f"--verify-top: must be >= 1, got {verify_top}")
     data = ScanNet25k(root, depth, cad_root, val_scenes)
     refs = [(i, r) for i, r in enumerate(data.frames) if not scenes or r.scene in scenes]
     if scenes:
@@ -214,17 +251,39 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     out = Path(out)
     if out.exists() and out.is_dir():
         raise InputError(f"--out: {out} is a folder; give the CSV file to write")
-    parts = out.with_name(out.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
-    done = {p.name for p in parts.glob("*.csv")}
-    todo = [i for i, r in refs if part_name(r.scene, r.frame) not in done]
+    settings = run_settings(data, model=model, config=config, retrieve=retrieve, verify_top=verify_top,
+                            retrieve_only_missing=retrieve_only_missing)
+    with RunFolder(out.with_name(out.name + ".parts"), settings, restart=restart, what=f"--out {out}") as run:
+        if restart:
+            out.unlink(missing_ok=True)
+        args = (str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
+        return _predict_in(run, data, refs, out, args, workers=workers, limit=limit, model=model, device=device,
+                           pool_cache=pool_cache, config=config, progress=progress, ray=ray,
+                           retrieve=retrieve, verify_top=verify_top, retrieve_only_missing=retrieve_only_missing,
+                           tqdm=tqdm)
+
+
+def _predict_in(run: RunFolder, data: Any, refs: list, out: Path, args: tuple, *, workers: int, limit: int | None,
+                model: str | None, device: str, pool_cache: str | Path | None, config: dict[str, Any] | None,
+                progress: bool, ray: str | None, retrieve: str | Path | None, verify_top: int,
+                retrieve_only_missing: bool, tqdm: Any) -> dict[str, Any]:
+    parts = run.path
+    present = run.part_names()
+    todo, n_redo = [], 0
+    for i, r in refs:
+        name = part_name(r.scene, r.frame)
+        if name not in present:
+            todo.append(i)
+            continue
+        rows, why = run.read_part(name, len(r.detections), len(COLUMNS))
+        if rows is None:
+            print(f"predict: redoing {name}: {why}", file=sys.stderr)
+            todo.append(i)
+            n_redo += 1
     n_before = len(refs) - len(todo)
     if limit is not None:
         todo = todo[: max(0, int(limit))]
     cache = str(pool_cache if pool_cache is not None else out.with_name(out.name + ".pools"))
-    args = (str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
-    if verify_top < 1:
-        raise InputError(f"--verify-top: must be >= 1, got {verify_top}")
     spec = None if retrieve is None else (str(retrieve), int(verify_top), bool(retrieve_only_missing))
     bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
     try:
@@ -244,16 +303,19 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
                 bar.update(1)
     finally:
         bar.close()
-    finished = all((parts / part_name(r.scene, r.frame)).exists() for _, r in refs)
+    merged: list[list[str]] | None = []
+    for _, r in refs:
+        rows, why = run.read_part(part_name(r.scene, r.frame), len(r.detections), len(COLUMNS))
+        if rows is None:
+            if why != "missing":
+                raise InputError(f"--out {out}: part {part_name(r.scene, r.frame)} changed during the run ({why})")
+            merged = None
+            break
+        merged += rows
     n_rows = 0
-    if finished:
-        rows: list[list[str]] = []
-        for _, r in refs:
-            with open(parts / part_name(r.scene, r.frame), newline="") as fh:
-                rows += list(csv.reader(fh))
-        rows.sort(key=lambda row: (row[0], row[1], int(row[2])))
-        _write_atomic(out, rows, header=True)
-        n_rows = len(rows)
-    return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "finished": finished,
-            "rows": n_rows, "csv": str(out) if finished else None}
-
+    if merged is not None:
+        merged.sort(key=lambda row: (row[0], row[1], int(row[2])))
+        write_csv_atomic(out, merged, header=COLUMNS)
+        n_rows = len(merged)
+    return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "redone": n_redo,
+            "finished": merged is not None, "rows": n_rows, "csv": str(out) if merged is not None else None}

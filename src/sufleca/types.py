@@ -67,9 +67,29 @@ class Camera:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     @classmethod
-    def from_K(cls, K: Any, width: int, height: int) -> Camera:
-        K = _as_array("K", K, (3, 3))
-        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+    def from_K(cls, K: Any, width: int, height: int, *, source: str | None = None) -> Camera:
+        """The camera of a 3x3 ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+
+        A K this camera cannot represent is refused with an ``InputError`` naming the value (and
+        ``source``, the file it came from, when given): skew ``|K[0,1]| > 1e-6 fx``,
+        ``|K[1,0]| > 1e-6 fy``, or a last row that is not (0, 0, 1) within 1e-9 (a scaled K too);
+        the ``Camera`` checks (focal lengths, principal point) name ``source`` as well.
+        """
+        where = f"intrinsics: {source}: K" if source is not None else "intrinsics: K"
+        K = _as_array(where, K, (3, 3))
+        if abs(K[0, 1]) > 1e-6 * abs(K[0, 0]):
+            raise InputError(f"{where}[0][1] (skew) = {K[0, 1]:.6g}, but only zero skew is supported "
+                             f"(|K[0][1]| <= 1e-6 fx = {1e-6 * abs(K[0, 0]):.3g})")
+        if abs(K[1, 0]) > 1e-6 * abs(K[1, 1]):
+            raise InputError(f"{where}[1][0] = {K[1, 0]:.6g}, must be 0")
+        if np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9:
+            raise InputError(f"{where} last row = ({K[2, 0]:.6g}, {K[2, 1]:.6g}, {K[2, 2]:.6g}), must be (0, 0, 1)")
+        try:
+            return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+        except InputError as exc:  # a focal length or principal point refused: name the file too
+            if source is None:
+                raise
+            raise InputError(str(exc).replace("intrinsics: ", f"intrinsics: {source}: ", 1)) from None
 
     @classmethod
     def from_fov(cls, fov_y_deg: float, width: int, height: int) -> Camera:

@@ -214,3 +214,37 @@ def test_gravity_reaches_the_verification(inputs, tmp_path):
         assert isinstance(data["confident"], bool)
     else:
         assert data["confident"] is False
+
+
+@pytest.mark.parametrize("case", ["degenerate CAD", "skewed K"])
+def test_degenerate_cad_and_skewed_intrinsics_exit_2_one_line(inputs, tmp_path, case):
+    """Issue #24: a CAD whose faces all have zero area, and a K with skew, are refused naming the file
+    (a degenerate CAD used to go on to report '0 matches')."""
+    import trimesh
+
+    if case == "degenerate CAD":
+        V = np.array([[0, 0, 0], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0], [0, 1, 0]])
+        flat = trimesh.Trimesh(V, [[0, 1, 2], [3, 3, 0], [2, 1, 0]], process=False)
+        (tmp_path / "flat.ply").write_bytes(flat.export(file_type="ply"))
+        over, needle = {"--cad": tmp_path / "flat.ply"}, "flat.ply"
+    else:
+        (tmp_path / "skew.json").write_text(json.dumps({"K": [[577.9, 4.0, 319.5], [0, 577.9, 239.5], [0, 0, 1]]}))
+        over, needle = {"--intrinsics": tmp_path / "skew.json"}, "skew.json: K[0][1] (skew) = 4"
+    res = run_cli("align", *base_args(inputs, **over), "--out", tmp_path / "o")
+    _one_line_error(res, needle)
+    if case == "degenerate CAD":
+        assert "degenerate" in res.stderr
+
+
+def test_a_frame_beyond_the_pixel_budget_is_a_note_line(inputs, tmp_path):
+    """max_pixels below the frame's 640x480: aligned at 320x240, one note line, and the pictures and
+    the camera of result.json at that resolution (the poses need no conversion)."""
+    (tmp_path / "budget.yaml").write_text("max_pixels: 76800\n")
+    res = run_cli("align", *base_args(inputs), "--config", tmp_path / "budget.yaml", "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr
+    notes = [line for line in res.stdout.splitlines() if line.startswith("note:")]
+    assert notes == ["note: 640x480 frame processed at 320x240 (max_pixels 76800)"]
+    data = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert data["diagnostics"]["resized"] == {"from": [640, 480], "to": [320, 240], "max_pixels": 76800}
+    assert (data["camera"]["width"], data["camera"]["height"]) == (320, 240)
+    assert Image.open(tmp_path / "o" / "overlay.png").size == Image.open(tmp_path / "o" / "image.png").size == (320, 240)

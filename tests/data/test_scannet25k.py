@@ -8,25 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sufleca.data.dataset import FrameDataset
-from sufleca.data.scannet25k import ScanNet25k, export_scannet25k, scene_name
-from sufleca.data.synthetic import SceneConfig, make_dataset
+from sufleca.data.scannet25k import ScanNet25k, scene_name
 from sufleca.errors import InputError
 from sufleca.eval.scan2cad import read_annotations
 from sufleca.geometry.transforms import compose
 from sufleca.predict import COLUMNS, frame_rows, predict
 from sufleca.types import AlignmentResult, Transform9D
-
-
-@pytest.fixture(scope="module")
-def export(tmp_path_factory):
-    """2 scenes x 2 frames of the test split, in our format and exported to the ScanNet25k layout."""
-    d = tmp_path_factory.mktemp("s25")
-    make_dataset(d / "frames", "test", 4, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),
-                 progress=False)
-    frames = FrameDataset(d / "frames")
-    export_scannet25k(frames, d / "s25", progress=False)
-    return frames, d / "s25"
 
 
 def test_export_reads_back(export):
@@ -203,12 +190,12 @@ def test_eval_scenes_reads_the_predict_csv(export, tmp_path, capsys):
     import json as _json
 
     from sufleca.cli import main
-    from sufleca.predict import _write_atomic
+    from sufleca.resume import write_csv_atomic
 
     frames, root = export
     data = ScanNet25k(root)
     rows = [r for ref in data.frames for r in frame_rows(data, ref, _OracleAligner(frames))]
-    _write_atomic(tmp_path / "oracle.csv", rows, header=True)
+    write_csv_atomic(tmp_path / "oracle.csv", rows, header=COLUMNS)
     assert main(["eval", "scenes", "--annotations", str(root / "full_annotations.json"), "--predictions",
                  str(tmp_path / "oracle.csv"), "--out", str(tmp_path / "ev")]) == 0
     ev = _json.loads((tmp_path / "ev" / "eval_scenes.json").read_text())
@@ -218,7 +205,7 @@ def test_eval_scenes_reads_the_predict_csv(export, tmp_path, capsys):
     objects = sorted({o.mesh_file for f in frames for o in f.objects})
     wrong = frozenset(objects[::2])
     rows = [r for ref in data.frames for r in frame_rows(data, ref, _OracleAligner(frames, wrong))]
-    _write_atomic(tmp_path / "half.csv", rows, header=True)
+    write_csv_atomic(tmp_path / "half.csv", rows, header=COLUMNS)
     assert main(["eval", "scenes", "--annotations", str(root / "full_annotations.json"), "--predictions",
                  str(tmp_path / "half.csv"), "--out", str(tmp_path / "ev2")]) == 0
     ev = _json.loads((tmp_path / "ev2" / "eval_scenes.json").read_text())

@@ -96,3 +96,24 @@ def test_eval_bad_input_exits_2_with_one_line(files, tmp_path, capsys):
     assert len(err) == 1 and "bad.csv line 2" in err[0] and "tz='oops'" in err[0]
     assert main(["eval", "scan2cad", "--annotations", str(tmp_path / "none.json"), "--predictions", str(bad)]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_eval_scenes_says_its_ranking_refuses_mixed_without_fit_and_names_unknown_scenes(files, tmp_path, capsys):
+    ann, a = files
+    gts = parse_annotations(ann, "none")
+    # the oracle without fit scores (a CSV with no fit_score column), plus rows of a scene not annotated
+    preds = [Prediction(g.scene_id, g.category, g.T_world_from_cad, 0.9) for g in gts]
+    preds += [Prediction("scene0999_00", "chair", gts[0].T_world_from_cad, 0.9)] * 2
+    csv = write_predictions_csv(tmp_path / "p.csv", preds)
+    text = csv.read_text().splitlines()
+    col = text[0].split(",").index("fitScore")
+    csv.write_text("\n".join(",".join(c for k, c in enumerate(line.split(",")) if k != col) for line in text) + "\n")
+    assert main(["eval", "scenes", "--annotations", str(a), "--predictions", str(csv)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ranking 'mixed' reads fit scores and none of the 7 predictions has one" in err[0] \
+        and "--ranking detector" in err[0]
+    assert main(["eval", "scenes", "--annotations", str(a), "--predictions", str(csv), "--ranking", "detector"]) == 0
+    cap = capsys.readouterr()
+    assert "ranking 'detector'" in cap.out
+    assert cap.err.strip() == ("warning: 2 predictions of 1 scenes without annotations are not scored: "
+                               "scene0999_00")

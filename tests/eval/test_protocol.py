@@ -169,9 +169,31 @@ def test_evaluate_frames_pools_in_world_coordinates():
 
 def test_unmatched_gt_reports_the_nearest_prediction():
     gts = [gt("A", "bed", [0, 0, 0])]
-    ev = evaluate([pred("A", "bed", [0.5, 0, 0], name="p")], gts)
+    ev = evaluate([pred("A", "bed", [0.5, 0, 0], fit=1.0, name="p")], gts)
     rec = ev.gt_records[0]
     assert not rec["correct"] and rec["nearest_unmatched"] and rec["translation_m"] == pytest.approx(0.5)
+
+
+def test_a_ranking_on_fit_scores_needs_them():
+    gts = [gt("A", "bed", [0, 0, 0]), gt("A", "bed", [2, 0, 0])]
+    preds = [pred("A", "bed", [0, 0, 0], det=0.9), pred("A", "bed", [2, 0, 0], det=0.8)]
+    for ranking in ("mixed", "fit"):
+        with pytest.raises(InputError, match=rf"^ranking '{ranking}' reads fit scores and none of the 2 predictions "
+                                             r"has one .*--ranking detector$"):
+            evaluate(preds, gts, ProtocolConfig(ranking=ranking))
+    assert evaluate(preds, gts, ProtocolConfig(ranking="detector")).inst_acc == 100.0
+    assert evaluate([], gts).inst_acc == 0.0  # no predictions: nothing to rank, nothing refused
+
+
+def test_predictions_of_unknown_scenes_are_counted():
+    gts = [gt("A", "bed", [0, 0, 0]), gt("B", "sofa", [0, 0, 0])]
+    preds = [pred("A", "bed", [0, 0, 0], fit=1.0), pred("Z", "bed", [0, 0, 0], fit=1.0),
+             pred("Z", "sofa", [0, 0, 0], fit=1.0), pred("Y", "bed", [0, 0, 0], fit=1.0)]
+    ev = evaluate(preds, gts)
+    assert ev.unknown_scenes == {"Y": 1, "Z": 2} and ev.to_dict()["unknown_scenes"] == {"Y": 1, "Z": 2}
+    assert ev.inst_acc == 50.0  # scene B counts, without predictions
+    only_known = ProtocolConfig(categories=("sofa",))  # a scene whose GT is all filtered out is still known
+    assert evaluate(preds[:1], gts, only_known).unknown_scenes == {}
 
 
 def test_summarize_accuracy_all_classes():

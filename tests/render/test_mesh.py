@@ -1,4 +1,6 @@
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -241,3 +243,126 @@ def test_cad_units_check_names_the_scale():
     with pytest.raises(InputError, match="scale factor"):
         mesh.scaled(-1.0)
     np.testing.assert_allclose(mesh.scaled(2.0).extents, [1.0, 1.6, 0.6])
+
+
+# --------------------------------------------------------------------------------------------
+# OBJ relative (negative) indices, degenerate meshes, file modes (issue #24)
+# --------------------------------------------------------------------------------------------
+CUBE_V = np.array([[x, y, z] for x in (0.0, 0.4) for y in (0.0, 0.6) for z in (0.0, 0.2)])
+CUBE_QUADS = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])
+CUBE_TRIS = np.concatenate([CUBE_QUADS[:, [0, 1, 2]], CUBE_QUADS[:, [0, 2, 3]]])
+CORNER_UV = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.8], [0.1, 0.8]])
+
+
+def cube_obj(faces: np.ndarray, form: str, relative: bool, header: str = "") -> str:
+    """OBJ text of the cube: ``form`` "v", "v/vt", "v//vn" or "v/vt/vn"; ``relative`` writes each
+    face's corners (v, vt, vn lines) just before it and indexes them -n..-1, else one list of 8
+    vertices (and one vt / vn per corner slot) with positive indices."""
+    has_vt, has_vn = "vt" in form, "vn" in form
+    normal = "vn 0 0 1\n"
+    lines = [header]
+    if not relative:
+        lines += [f"v {x:g} {y:g} {z:g}\n" for x, y, z in CUBE_V]
+        lines += [f"vt {u:g} {v:g}\n" for u, v in CORNER_UV] if has_vt else []
+        lines += [normal] if has_vn else []
+    for face in faces:
+        n = len(face)
+        if relative:
+            lines += [f"v {x:g} {y:g} {z:g}\n" for x, y, z in CUBE_V[face]]
+            lines += [f"vt {u:g} {v:g}\n" for u, v in CORNER_UV[:n]] if has_vt else []
+            lines += [normal] * n if has_vn else []
+        refs = []
+        for k, vi in enumerate(face):
+            v = str(k - n) if relative else str(vi + 1)
+            vt = (str(k - n) if relative else str(k + 1)) if has_vt else ""
+            vn = (str(k - n) if relative else "1") if has_vn else ""
+            refs.append(v + (f"/{vt}" if has_vt or has_vn else "") + (f"/{vn}" if has_vn else ""))
+        lines.append("f " + " ".join(refs) + "\n")
+    return "".join(lines)
+
+
+def corner_uv_set(m: Mesh) -> np.ndarray:
+    """Sorted unique (x, y, z, u, v) rows of every face corner."""
+    return np.unique(np.round(np.c_[m.vertices[m.faces].reshape(-1, 3), m.uv[m.faces].reshape(-1, 2)], 6), axis=0)
+
+
+@pytest.mark.parametrize("form", ["v", "v/vt", "v//vn", "v/vt/vn"])
+@pytest.mark.parametrize("shape", ["triangles", "quads"])
+def test_obj_relative_indices_count_back_from_their_line(tmp_path, form, shape):
+    faces = CUBE_TRIS if shape == "triangles" else CUBE_QUADS
+    (tmp_path / "pos.obj").write_text(cube_obj(faces, form, relative=False))
+    (tmp_path / "rel.obj").write_text(cube_obj(faces, form, relative=True))
+    pos, rel = load_mesh(tmp_path / "pos.obj"), load_mesh(tmp_path / "rel.obj")
+    assert len(pos.faces) == len(rel.faces) == 12
+    np.testing.assert_allclose(triangle_set(rel), triangle_set(pos), atol=1e-9)
+    np.testing.assert_allclose(rel.bounds, [[0, 0, 0], [0.4, 0.6, 0.2]], atol=1e-9)
+    assert rel.name == "rel"
+
+
+def test_obj_relative_indices_keep_the_texture_beside_the_file(tmp_path):
+    tex = np.random.default_rng(3).integers(0, 256, (8, 12, 3), dtype=np.uint8)
+    sub = tmp_path / "cad"
+    sub.mkdir()
+    Image.fromarray(tex).save(sub / "wood.png")
+    (sub / "cube.mtl").write_text("newmtl wood\nKd 1 1 1\nmap_Kd wood.png\n")
+    header = "mtllib cube.mtl\nusemtl wood\n"
+    (sub / "pos.obj").write_text(cube_obj(CUBE_QUADS, "v/vt/vn", relative=False, header=header))
+    (sub / "rel.obj").write_text(cube_obj(CUBE_QUADS, "v/vt/vn", relative=True, header=header))
+    pos, rel = load_mesh(sub / "pos.obj"), load_mesh(sub / "rel.obj")
+    assert pos.has_texture and rel.has_texture
+    np.testing.assert_array_equal(rel.texture, tex)
+    np.testing.assert_allclose(corner_uv_set(rel), corner_uv_set(pos), atol=1e-9)
+    np.testing.assert_allclose(triangle_set(rel), triangle_set(pos), atol=1e-9)
+
+
+def test_obj_absolute_indices_rewrite():
+    from sufleca.render.mesh import _obj_absolute_indices
+
+    text = (b"v 0 0 0\nv 1 0 0\nvt 0 0\nv 0 1 0\nvn 0 0 1\nf -3/-1/-1 -2/-1/-1 -1/-1/-1 # tri\r\n"
+            b"l -3 -1\nv 0 0 -1\nvt 1 1\np -1\nf 1 -3 \\\n-1\n")
+    want = (b"v 0 0 0\nv 1 0 0\nvt 0 0\nv 0 1 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\n"
+            b"l 1 3\nv 0 0 -1\nvt 1 1\np 4\nf 1 2 4\n")
+    assert _obj_absolute_indices(text, "x.obj") == want
+    for bad in (b"v 0 0 0\nf -2 -1 -1\n", b"v 0 0 0\nf -0 1 1\n", b"v 0 0 0\nvt 0 0\nf 1/-2 1/-1 1/-1\n"):
+        with pytest.raises(InputError, match=r"x\.obj.*line [23]: relative index") as info:
+            _obj_absolute_indices(bad, "x.obj")
+        assert "\n" not in str(info.value)
+
+
+def test_obj_without_relative_indices_is_read_by_trimesh_directly(tmp_path, monkeypatch):
+    import sufleca.render.mesh as mesh_module
+
+    def fail(*_args, **_kwargs):
+        raise AssertionError("pre-pass ran on a file without relative indices")
+
+    monkeypatch.setattr(mesh_module, "_obj_absolute_indices", fail)
+    # minus signs in coordinates and in a comment line do not trigger the rewrite
+    (tmp_path / "pos.obj").write_text("# f -1\n" + cube_obj(CUBE_TRIS, "v", relative=False).replace("v 0 ", "v -0 "))
+    assert len(load_mesh(tmp_path / "pos.obj").faces) == 12
+
+
+def test_all_degenerate_faces_raise_one_line_input_error(tmp_path):
+    # collinear (1 2 3) and repeated-vertex (1 1 2, 4 4 4) faces: nothing to render
+    (tmp_path / "flat.obj").write_text("v 0 0 0\nv 1 1 1\nv 2 2 2\nv 0 1 0\nf 1 2 3\nf 1 1 2\nf 4 4 4\n")
+    V = np.array([[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [0, 1, 0]])
+    flat = trimesh.Trimesh(V, [[0, 1, 2], [3, 3, 0], [1, 1, 1]], process=False)
+    (tmp_path / "flat.ply").write_bytes(flat.export(file_type="ply"))
+    for name in ("flat.obj", "flat.ply"):
+        with pytest.raises(InputError, match="all 3 faces are degenerate") as info:
+            load_mesh(tmp_path / name)
+        assert name in str(info.value) and "\n" not in str(info.value)
+    # one face with area among degenerate ones is a mesh
+    (tmp_path / "one.obj").write_text("v 0 0 0\nv 1 1 1\nv 2 2 2\nv 0 1 0\nf 1 2 3\nf 1 2 4\n")
+    assert len(load_mesh(tmp_path / "one.obj").faces) == 2
+
+
+def test_saved_mesh_files_get_the_mode_open_gives(tmp_path):
+    tex = np.random.default_rng(0).integers(0, 256, (4, 4, 3), dtype=np.uint8)
+    old = os.umask(0o022)
+    try:
+        written = save_mesh(textured_box(tex), tmp_path / "m.obj") + save_mesh(textured_box(tex), tmp_path / "m.ply")
+    finally:
+        os.umask(old)
+    assert {p.suffix for p in written} == {".obj", ".mtl", ".png", ".ply"}
+    for p in written:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644, p.name

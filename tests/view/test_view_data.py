@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from view_fixtures import PART_ROWS, write_run
+from view_fixtures import HEADER, PART_ROWS, write_run
 
 from sufleca.errors import InputError
 from sufleca.view.data import FAILED_COLOR, kind_of, read_alignment, read_dataset_run
@@ -99,6 +99,19 @@ def test_a_partial_run_reads_its_parts_sorted(tmp_path):
     assert (failed.instance, failed.status, failed.t, failed.fit_score) == (1, "too_few_matches", None, None)
     assert failed.category_name == "table"
     assert run.status_counts() == {"ok": 3, "too_few_matches": 1}
+
+
+def test_a_damaged_part_is_left_out_and_a_cut_row_is_one_line(tmp_path, capsys):
+    csv_path = write_run(tmp_path / "run", complete=False)
+    part = csv_path.with_name("pred.csv.parts") / "scene0000_00__000000.csv"
+    part.write_bytes(part.read_bytes()[:50])  # cut short, as a crash of a foreign writer could leave it
+    run = read_dataset_run(csv_path)
+    assert len(run.rows) == sum(len(r) for r in PART_ROWS.values()) - 1
+    assert f"sufleca view: {part} left out: no end line" in capsys.readouterr().err
+    cut = tmp_path / "cut.csv"
+    cut.write_text(HEADER + "\n" + PART_ROWS["scene0001_00__000100.csv"][0][:40] + "\n")
+    with pytest.raises(InputError, match=rf"^{cut}:2: not a `sufleca predict` row \(TypeError"):
+        read_dataset_run(cut)
 
 
 def test_a_complete_run_reads_its_csv_eval_and_sweeps(run_dir):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from sufleca.resume import write_part
+
 PART_ROWS = {
     # scene0001_00 has two frames; one detection of frame 000000 was not aligned
     "scene0001_00__000000.csv": [
@@ -25,8 +27,8 @@ def write_run(root, complete: bool):
     root.mkdir(parents=True, exist_ok=True)
     parts = root / "pred.csv.parts"
     parts.mkdir()
-    for name, rows in PART_ROWS.items():
-        (parts / name).write_text("\n".join(rows) + "\n")
+    for name, rows in PART_ROWS.items():  # as `sufleca predict` writes them (rows, then the end line)
+        write_part(parts / name, [r.split(",") for r in rows], len(rows))
     if complete:
         rows = sorted((r for rs in PART_ROWS.values() for r in rs), key=lambda r: (r.split(",")[0], r.split(",")[1],
                                                                                    int(r.split(",")[2])))

@@ -2,7 +2,9 @@
 
 Each subcommand lives in its own module of this package, which exposes ``register(subparsers)``
 (adds its parser and sets ``func``). ``main`` turns a ``SuflecaError`` (invalid input) into exit
-code 2 with one line on stderr, never a traceback.
+code 2 with one line on stderr, never a traceback; Ctrl-C into exit 130 and SIGTERM (what
+``timeout``, batch schedulers and container stops send) into exit 143, both after the command's
+own clean-up (its workers stopped, its temporary files left for the next run to remove).
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 
 from ..errors import SuflecaError
 
@@ -36,6 +40,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """Raised in the main thread by SIGTERM while a command runs (a BaseException, like
+    KeyboardInterrupt, so that only clean-up code sees it on its way out)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     # torch's OpenMP threads spin while waiting; on a busy 2-core machine that slows every command
     # tenfold (measured). Passive waiting unless the user chose otherwise; torch is imported later.
@@ -50,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         return int(args.func(args) or 0)
     except SuflecaError as exc:
@@ -58,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"sufleca {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"sufleca {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

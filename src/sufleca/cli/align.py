@@ -61,6 +61,7 @@ def load_config_file(path: str | None):
 def run(args: argparse.Namespace) -> int:
     from ..io import (
         check_depth_units,
+        check_writable_dir,
         default_depth_scale,
         parse_intrinsics,
         read_depth,
@@ -68,10 +69,13 @@ def run(args: argparse.Namespace) -> int:
         read_mask,
     )
     from ..models.registry import resolve_device
+    from ..pool import default_cache_dir
     from ..render.mesh import check_cad_units, load_mesh
     from .outputs import prepare_out_dir, write_alignment_outputs
 
     out = prepare_out_dir(args.out)
+    pool_cache = check_writable_dir(args.pool_cache if args.pool_cache is not None else default_cache_dir(),
+                                    "--pool-cache")
     resolve_device(args.device)
     image = read_image(args.image)
     H, W = image.shape[:2]
@@ -99,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from ..types import Observation
 
     model = load_featurizer(args.model, device=args.device)
-    aligner = Aligner(config, model=model, pool_cache=args.pool_cache)
+    aligner = Aligner(config, model=model, pool_cache=pool_cache)
     observation = Observation(image, depth, mask, camera, up_cam=up_cam)
     payload_extra: dict = {}
     if args.cad is None:
@@ -130,7 +134,15 @@ def run(args: argparse.Namespace) -> int:
     payload = result.to_dict()
     payload.update({"cad": str(cad_path), "cad_scale": args.cad_scale, "image": str(args.image)})
     payload.update(payload_extra)
+    resized = result.diagnostics.get("resized")
+    if resized:  # the pictures at the resolution it was aligned at (a full-size overlay costs gigabytes)
+        from ..geometry.resize import resize_frame
+
+        small = resize_frame(image, depth, [], camera=camera, width=resized["to"][0], height=resized["to"][1])
+        image, camera = small.image, small.camera
     written = write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
+    if resized:
+        print(resize_note(resized))
     print(summary_line(result))
     if result.ok:
         T = result.T_cam_from_cad
@@ -151,6 +163,12 @@ def parse_vector(text: str, flag: str) -> np.ndarray:
     if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
         raise InputError(f"{flag}: expected a non-zero vector 'x,y,z', got {text!r}")
     return v
+
+
+def resize_note(resized: dict) -> str:
+    """The note line for a frame aligned at a reduced resolution (the ``resized`` diagnostic)."""
+    (w, h), (w2, h2) = resized["from"], resized["to"]
+    return f"note: {w}x{h} frame processed at {w2}x{h2} (max_pixels {resized['max_pixels']})"
 
 
 def summary_line(result) -> str:

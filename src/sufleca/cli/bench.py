@@ -42,11 +42,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..data.dataset import FrameDataset
     from ..eval.report import benchmark_report
+    from ..io import check_writable_dir
 
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit must be >= 1, got {args.limit}")
+    out = check_writable_dir(args.out, "--out")
+    check_writable_dir(args.pool_cache or out / "pools", "--pool-cache")
+    if args.results:
+        check_writable_dir(args.results, "--results")
     dataset = FrameDataset(args.data)
-    out = Path(args.out)
     factory = make_aligner_factory(args.model, device=args.device,
                                    pool_cache=args.pool_cache or out / "pools", seed=args.seed)
     summary = run_benchmark(dataset, out, args.variant, limit=args.limit, aligner_factory=factory,

@@ -49,7 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_make(args: argparse.Namespace) -> int:
     from ..data.synthetic import SceneConfig, make_dataset
     from ..errors import InputError
+    from ..io import check_writable_dir
 
+    check_writable_dir(args.out, "--out")
     cfg = SceneConfig()
     if args.views_per_scene is not None:
         if args.views_per_scene < 1:

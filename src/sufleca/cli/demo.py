@@ -20,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .outputs import prepare_out_dir
+
+    prepare_out_dir(args.out)  # before the demo's imports and scene: a bad --out is one line, at once
     from ..demo import DEMO_SEED, run_demo
 
     run_demo(args.out, seed=DEMO_SEED if args.seed is None else args.seed, model=args.model,

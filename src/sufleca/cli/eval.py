@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+import sys
 
 from ..eval.errors import SCALE_ERRORS, AccuracyConfig
 from ..eval.protocol import RANKINGS, ProtocolConfig, evaluate, evaluate_frames
@@ -76,6 +76,9 @@ def _frame_predictions(path: str) -> list:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..io import check_writable_dir
+
+    out = check_writable_dir(args.out, "--out") if args.out else None
     accuracy = AccuracyConfig(max_translation_m=args.max_translation_cm / 100.0,
                               max_rotation_deg=args.max_rotation_deg, max_scale_pct=args.max_scale_pct,
                               scale_error=args.scale_error)
@@ -92,10 +95,13 @@ def run(args: argparse.Namespace) -> int:
         title = "scene-level (Vid2CAD protocol: pooled, NMS, per-class cap)"
     print(f"{title}; GT centre convention {args.center!r}; ranking {args.ranking!r}; "
           f"{len(ev.pred_records)} predictions, {ev.n_gt} GT instances")
+    if ev.unknown_scenes:
+        names = sorted(ev.unknown_scenes)
+        shown = ", ".join(names[:5]) + (f", ... ({len(names) - 5} more)" if len(names) > 5 else "")
+        print(f"warning: {sum(ev.unknown_scenes.values())} predictions of {len(names)} scenes without annotations "
+              f"are not scored: {shown}", file=sys.stderr)
     print(evaluation_table(ev))
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+    if out is not None:
         payload = {"mode": args.eval_mode, "annotations_file": str(args.annotations),
                    "predictions_file": str(args.predictions), "center": args.center, **ev.to_dict()}
         path = out / f"eval_{args.eval_mode}.json"

@@ -64,6 +64,7 @@ def _read_overrides(path: str | None) -> tuple[dict, dict]:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    from ..io import check_writable_dir
     from ..models.registry import load_featurizer
     from ..render.mesh import UP_AXES
     from ..retrieval import IndexConfig, TemplateConfig, build_index, discover_cads
@@ -71,6 +72,10 @@ def run_build(args: argparse.Namespace) -> int:
 
     if args.up_axis not in UP_AXES:
         raise InputError(f"--up-axis: {args.up_axis!r} not in {sorted(UP_AXES)}")
+    out = Path(args.out)
+    if out.is_dir() and any(out.iterdir()) and not (out / "manifest.json").is_file():
+        raise InputError(f"--out: {out} exists and is not a retrieval index; not overwriting it")
+    check_writable_dir(out, "--out")  # (an empty folder there is replaced by the index)
     t_over, i_over = _read_overrides(args.config)
     tcfg, icfg = TemplateConfig.from_dict(t_over), IndexConfig.from_dict(i_over)
     sources = discover_cads(args.mesh_dirs, args.categories, up_axis=args.up_axis)
@@ -90,7 +95,7 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_train_head(args: argparse.Namespace) -> int:
-    from ..io import read_mapping_file
+    from ..io import check_writable_dir, read_mapping_file
     from ..models.registry import load_featurizer
     from ..retrieval import IndexConfig, TemplateConfig
     from ..retrieval.head import save_head
@@ -98,8 +103,7 @@ def run_train_head(args: argparse.Namespace) -> int:
 
     cfg = HeadTrainConfig() if args.config is None else \
         HeadTrainConfig.from_dict(read_mapping_file(args.config, "--config"))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_writable_dir(args.out, "--out")
     base = load_featurizer(args.model, device=args.device)
     if cfg.head.in_dim != base.dim:
         cfg = cfg.replace(head=cfg.head.replace(in_dim=int(base.dim)))

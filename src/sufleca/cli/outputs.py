@@ -8,24 +8,17 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..io import write_json_atomic
+from ..io import check_writable_dir, write_json_atomic
 from ..render.mesh import Mesh
 from ..types import AlignmentResult, Camera
 from ..viz import export_scene, overlay, save_png
 
 
 def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
-    """Create the output folder ``path`` before any work, or raise ``InputError`` in one line when it
-    names an existing file or cannot be created (read-only place, a file on the way)."""
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{flag}: {out} exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{flag}: cannot create folder {out} ({exc.strerror or type(exc).__name__})") from None
-    return out
+    """Create the output folder ``path`` before any work and prove it writable, or raise
+    ``InputError`` in one line when it names an existing file or cannot be written (read-only
+    place, a file on the way): ``io.check_writable_dir``."""
+    return check_writable_dir(path, flag)
 
 
 write_json = write_json_atomic  # result.json / retrieval.json: strict JSON, NaN/inf as null

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -80,6 +78,8 @@ def _build_one(mesh_path: str, up_axis: str, out_dir: str) -> dict[str, Any]:
 
 
 def _write_index(out: Path, entries: dict[str, dict[str, Any]]) -> Path:
+    from ..io import atomic_write
+
     path = out / "index.json"
     index: dict[str, Any] = {"version": INDEX_VERSION, "pools": {}}
     if path.is_file():
@@ -90,16 +90,15 @@ def _write_index(out: Path, entries: dict[str, dict[str, Any]]) -> Path:
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise InputError(f"index {str(path)!r}: exists but is not valid JSON; move it away") from None
     index["pools"].update(entries)
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".index.json.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_write(path, "w") as f:
         json.dump(index, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
     return path
 
 
 def run_build(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from ..io import check_writable_dir
     from ..models.registry import load_featurizer
     from ..parallel import run_tasks
     from ..render.mesh import UP_AXES
@@ -112,8 +111,7 @@ def run_build(args: argparse.Namespace) -> int:
     for m in meshes:
         if not Path(m).is_file():
             raise InputError(f"mesh file {m!r}: not found")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_writable_dir(args.out, "--out")
     entries: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
     load_featurizer(args.model, device=args.device)  # fail fast, here, on a bad --model or --device

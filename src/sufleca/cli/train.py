@@ -24,11 +24,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..io import check_writable_dir
     from ..train import TrainConfig, launch
 
     cfg = TrainConfig.from_yaml(args.config)
     if args.resume is not None and not str(args.resume).strip():
         raise InputError("--resume: empty path")
+    # the run folder (and a crop cache set apart from it) before the crops are built
+    check_writable_dir(args.out if args.out is not None else cfg.out_dir,
+                       "--out" if args.out is not None else f"{args.config}: out_dir")
+    if cfg.cache_dir is not None:
+        check_writable_dir(cfg.cache_dir, f"{args.config}: cache_dir")
     res = launch(cfg, resume=args.resume, out_dir=args.out, progress=not args.no_progress)
     summary = {"step": res.step, "wall_s": round(res.wall_s, 1), "model": str(res.model_path),
                "best_model": str(res.best_model_path) if res.best_model_path else None, "best_val": res.best_val}

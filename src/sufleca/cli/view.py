@@ -36,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
     import_viser()  # without the extra: one line saying how to install it, before any work
     if args.out is not None:
         from ..view.export import export
+        from .outputs import prepare_out_dir
+
+        prepare_out_dir(args.out)
 
         written = export(load(args.result, args.eval), args.out)
         print("wrote " + ", ".join(str(p) for p in written))

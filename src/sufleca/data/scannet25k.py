@@ -5,7 +5,7 @@ Read and written here (``docs/datasets.md`` says it field by field)::
     ROOT/full_annotations.json            Scan2CAD annotations (eval.scan2cad reads them)
     ROOT/Dataset/roca_per_frame.json      {"<scene>/color/<frame>.jpg": [detection, ...]}
     ROOT/Dataset/scan2cad_val_scenes.json {"<scene>": [...]} (only the keys are read)
-    ROOT/Images/<scene>/intrinsics_color.txt     3x3 or 4x4, fx fy cx cy used
+    ROOT/Images/<scene>/intrinsics_color.txt     3x3 or 4x4, its top-left 3x3 K (no skew; Camera.from_K)
     ROOT/Images/<scene>/color/<frame>.jpg
     ROOT/Images/<scene>/{true_depth,finetuned_depth}/<frame>.png   16-bit, millimetres, 0 = invalid
     ROOT/Images/<scene>/pose/<frame>.txt         4x4 camera-to-world
@@ -161,7 +161,7 @@ class ScanNet25k:
         K = read_matrix(d / "intrinsics_color.txt", "intrinsics")
         if K.shape not in ((3, 3), (4, 4)):
             raise InputError(f"intrinsics: {d / 'intrinsics_color.txt'}: expected 3x3 or 4x4, got {K.shape}")
-        camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H)
+        camera = Camera.from_K(K[:3, :3], W, H, source=str(d / "intrinsics_color.txt"))
         pose_path = d / "pose" / f"{ref.frame}.txt"
         M = read_matrix(pose_path, "pose")
         if M.shape != (4, 4):

@@ -761,6 +761,9 @@ _WORKER: _FrameMaker | None = None
 
 def _init_worker(*args: Any) -> None:
     global _WORKER
+    from ..parallel import watch_parent
+
+    watch_parent()  # a killed `data make` leaves no worker behind
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _WORKER = _FrameMaker(*args)
 

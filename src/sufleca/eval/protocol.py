@@ -322,6 +322,8 @@ class Evaluation:
     errors of the matched prediction, or of the nearest kept prediction of its class when unmatched).
     pred_records: one dict per prediction (its fate: "matched", "unmatched", "duplicate", "capped",
     "ignored_category"; its ranking score and errors against its match).
+    unknown_scenes: the scenes of predictions that no GT instance belongs to (not scored: a wrong
+    annotations file or scene names that differ), with their prediction counts.
     """
 
     per_category: dict[str, CategoryAccuracy]
@@ -330,6 +332,7 @@ class Evaluation:
     gt_records: list[dict[str, Any]]
     pred_records: list[dict[str, Any]]
     config: ProtocolConfig
+    unknown_scenes: dict[str, int] = dataclasses.field(default_factory=dict)  # scene -> predictions not scored
 
     @property
     def n_gt(self) -> int:
@@ -350,15 +353,25 @@ class Evaluation:
             "config": self.config.to_dict(),
             "instances": self.gt_records,
             "predictions": self.pred_records,
+            "unknown_scenes": dict(self.unknown_scenes),
         }
 
 
 def evaluate(predictions: Iterable[Prediction], gts: Iterable[GTInstance],
              config: ProtocolConfig | None = None) -> Evaluation:
-    """Score predictions (scene frame) against GT instances with the protocol of ``config``."""
+    """Score predictions (scene frame) against GT instances with the protocol of ``config``.
+
+    A ranking that reads ``S_fit`` (``"mixed"``, ``"fit"``) is refused in one line when no prediction
+    has one (``"detector"`` is the ranking for them); predictions of scenes without any GT instance
+    are not scored and are counted in ``Evaluation.unknown_scenes``.
+    """
     c = config or ProtocolConfig()
     wanted = set(c.categories) if c.categories else None
     preds = list(predictions)
+    gts = list(gts)
+    if c.ranking != "detector" and preds and all(p.fit_score is None for p in preds):
+        raise InputError(f"ranking {c.ranking!r} reads fit scores and none of the {len(preds)} predictions has one "
+                         f"(no fit_score column?); rank by the detector alone with --ranking detector")
     gt_all = [g for g in gts if wanted is None or g.category in wanted]
     gt_by_scene: dict[str, list[int]] = defaultdict(list)
     for g, gt in enumerate(gt_all):
@@ -439,7 +452,9 @@ def evaluate(predictions: Iterable[Prediction], gts: Iterable[GTInstance],
         rec.update(gt_err.get(g, {"prediction": None, "translation_m": None, "rotation_deg": None,
                                   "scale_pct": None}))
         gt_records.append(rec)
-    return Evaluation(per, cat, inst, gt_records, pred_records, c)
+    known = {g.scene_id for g in gts}
+    unknown = {scene: len(idx) for scene, idx in sorted(pred_by_scene.items()) if scene not in known}
+    return Evaluation(per, cat, inst, gt_records, pred_records, c, unknown)
 
 
 def evaluate_frames(frame_predictions: Iterable[FramePrediction], gts: Iterable[GTInstance],

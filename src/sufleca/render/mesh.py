@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-import tempfile
+import re
 from pathlib import Path
 from typing import Any
 
@@ -390,14 +390,76 @@ def _check_file(path: Path, what: str = "mesh file") -> None:
         raise InputError(f"{what} {str(path)!r}: empty file")
 
 
+# An OBJ f/l/p line holding a "-": a relative (negative) index, as no other "-" can stand there
+# but in a comment (then the rewrite changes nothing). Searched in "\n" + data: a literal first
+# character lets the regex engine jump from line to line (0.14 s for 22 MB, trimesh takes 1.2 s).
+_OBJ_RELATIVE_INDEX = re.compile(rb"\n[ \t]*[flp][ \t][^\n-]*-")
+_OBJ_INDEX_KINDS = (b"v", b"vt", b"vn")  # what the 1st, 2nd, 3rd number of an f-line "v/vt/vn" counts
+
+
+def _obj_absolute_indices(data: bytes, source: str) -> bytes:
+    """OBJ text ``data`` with every relative index of its f, l and p lines made absolute.
+
+    Per the OBJ specification index -k refers to the k-th last ``v`` (or ``vt``, ``vn``: each counted
+    in its own list) read *before that line*; -1 is the latest. trimesh counts it from the end of
+    the whole file instead, which joins the wrong vertices silently when vertices follow the faces
+    that use them. Lines are joined at backslash continuations as trimesh does; a face line's
+    trailing comment is dropped. Raises ``InputError`` naming ``source`` for a relative index that
+    reaches before the first element of its list (or is -0).
+    """
+    counts = dict.fromkeys(_OBJ_INDEX_KINDS, 0)
+    lines = data.replace(b"\r\n", b"\n").replace(b"\\\n", b"").split(b"\n")
+    for lineno, line in enumerate(lines, start=1):
+        words = line.split()
+        if not words:
+            continue
+        key = words[0]
+        if key in counts:
+            counts[key] += 1
+        elif key in (b"f", b"l", b"p") and b"-" in line:
+            out = [key]
+            for word in words[1:]:
+                if word.startswith(b"#"):
+                    break
+                refs = word.split(b"/")
+                for k, ref in enumerate(refs[:3]):
+                    if ref.startswith(b"-"):
+                        kind = _OBJ_INDEX_KINDS[k]
+                        try:
+                            back = int(ref)
+                        except ValueError:
+                            raise InputError(f"mesh file {source!r}: line {lineno}: index {ref.decode(errors='replace')!r} "
+                                             "is not an integer") from None
+                        if not -counts[kind] <= back <= -1:
+                            raise InputError(f"mesh file {source!r}: line {lineno}: relative index {back} is not one "
+                                             f"of the {counts[kind]} {kind.decode()} lines above it")
+                        refs[k] = b"%d" % (counts[kind] + back + 1)
+                out.append(b"/".join(refs))
+            lines[lineno - 1] = b" ".join(out)
+    return b"\n".join(lines)
+
+
+def _degenerate(mesh: Mesh) -> bool:
+    """True when no face of ``mesh`` has positive area: twice its area is at most 1e-12 times the
+    squared largest extent (repeated or collinear vertices, up to rounding)."""
+    V = mesh.vertices.astype(np.float64)
+    tri = V[mesh.faces]
+    twice_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return not bool(np.any(twice_area > 1e-12 * float(np.ptp(V, axis=0).max()) ** 2))
+
+
 def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = None) -> Mesh:
     """Read a triangle mesh (.obj, .ply, .off, .stl, .glb, .gltf) into a ``Mesh`` in its own frame.
 
     Scene node transforms are applied and parts concatenated; textures and colours are kept as the
     module docstring describes. ``up_axis`` declares the file's up direction (it is not stored in
     mesh files; glTF and ShapeNet use "+y"); ``name`` defaults to the file stem. Raises a one-line
-    ``InputError`` naming the file when it is missing, empty, unreadable or holds no triangles.
+    ``InputError`` naming the file when it is missing, empty, unreadable, holds no triangles or only
+    degenerate (zero-area) ones. An OBJ's relative (negative) indices count back from their own line,
+    as the OBJ specification says (``_obj_absolute_indices``).
     """
+    from io import BytesIO
+
     import trimesh
 
     p = Path(path)
@@ -407,8 +469,18 @@ def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = N
     if ext not in MESH_FORMATS:
         raise InputError(f"mesh file {str(p)!r}: unsupported extension {ext!r}; use one of {MESH_FORMATS}")
     _check_file(p)
+    source: Any = str(p)
+    options: dict[str, Any] = {}
+    if ext == ".obj":
+        try:
+            data = p.read_bytes()
+        except OSError as exc:
+            raise InputError(f"mesh file {str(p)!r}: cannot be read ({type(exc).__name__}: {exc.strerror})") from None
+        if _OBJ_RELATIVE_INDEX.search(b"\n" + data) is not None:  # rewritten; the resolver finds .mtl, textures
+            source = BytesIO(_obj_absolute_indices(data, str(p)))
+            options = {"file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(str(p))}
     try:
-        loaded = trimesh.load(str(p), process=False)
+        loaded = trimesh.load(source, process=False, **options)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many unrelated types for malformed files
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise InputError(f"mesh file {str(p)!r}: cannot be read as {ext[1:]} ({type(exc).__name__}: {first})") \
@@ -431,7 +503,11 @@ def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = N
     V = np.concatenate([q.vertices for q in parts])
     if not np.all(np.isfinite(V)):
         raise InputError(f"mesh file {str(p)!r}: vertices contain NaN or inf")
-    return _merge_parts(parts, up_axis, name if name is not None else p.stem)
+    mesh = _merge_parts(parts, up_axis, name if name is not None else p.stem)
+    if _degenerate(mesh):
+        raise InputError(f"mesh file {str(p)!r}: all {len(mesh.faces)} faces are degenerate (zero area: repeated "
+                         "or collinear vertices); nothing to render")
+    return mesh
 
 
 # --------------------------------------------------------------------------------------------
@@ -457,15 +533,11 @@ def _to_trimesh(mesh: Mesh, bake_texture: bool) -> Any:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``data`` into ``path`` atomically, with a plain ``open()``'s mode (``io.atomic_write``)."""
+    from ..io import atomic_write
+
+    with atomic_write(path) as f:
+        f.write(data)
 
 
 def save_mesh(mesh: Mesh, path: str | os.PathLike) -> list[Path]:

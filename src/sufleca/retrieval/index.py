@@ -42,6 +42,7 @@ import torch
 from ..config import ConfigBase
 from ..errors import ConfigError, InputError, StaleCacheError, SuflecaError
 from ..render.mesh import Mesh, load_mesh, mesh_hash
+from ..resume import remove_stale_temporaries
 from .ann import ANN_KINDS, AnnIndex, brute_force
 from .head import patch_positions
 from .pooling import gem_pool, masked_patch_descriptors
@@ -495,6 +496,7 @@ def load_index(path: str | os.PathLike, featurizer=None, template_config: Templa
 
 def _temp_sibling(target: Path) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(target.parent, prefix=f".{target.name}.")  # what a killed build left
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     return tmp

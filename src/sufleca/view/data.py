@@ -21,6 +21,7 @@ import csv
 import dataclasses
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -357,15 +358,15 @@ def _row(rec: dict[str, str], where: str) -> PredictionRow:
             t=tuple(nums[0:3]) if posed else None, q_wxyz=tuple(nums[3:7]) if posed else None,
             s=tuple(nums[7:10]) if posed else None, object_score=_num(rec.get("object_score", "")),
             fit_score=_num(rec.get("fit_score", "")), status=rec.get("status", "") or "?")
-    except (KeyError, ValueError) as exc:
+    except (KeyError, ValueError, TypeError) as exc:  # TypeError: a row cut short (None fields)
         raise InputError(f"{where}: not a `sufleca predict` row ({type(exc).__name__}: {exc})") from None
 
 
 def read_predictions(csv_path: Path | None, parts_dir: Path | None,
                      columns: Sequence[str] | None = None) -> list[PredictionRow]:
     """The rows of a predictions CSV (with its header), else of every part file of ``parts_dir``
-    (no header: ``columns``, by default ``sufleca.predict.COLUMNS``), sorted by (scene, frame,
-    instance)."""
+    (no header: ``columns``, by default ``sufleca.predict.COLUMNS``; a part that does not verify is
+    left out with a line on stderr), sorted by (scene, frame, instance)."""
     rows: list[PredictionRow] = []
     if csv_path is not None and csv_path.is_file():
         with open(csv_path, newline="") as fh:
@@ -374,10 +375,15 @@ def read_predictions(csv_path: Path | None, parts_dir: Path | None,
     elif parts_dir is not None and parts_dir.is_dir():
         if columns is None:
             from ..predict import COLUMNS as columns
+        from ..resume import parse_part
+
         for part in sorted(parts_dir.glob("*.csv")):
-            with open(part, newline="") as fh:
-                for n, values in enumerate(csv.reader(fh), start=1):
-                    rows.append(_row(dict(zip(columns, values)), f"{part}:{n}"))
+            values_list, why = parse_part(part.read_bytes(), None, len(columns))
+            if values_list is None:  # the next `sufleca predict` redoes it
+                print(f"sufleca view: {part} left out: {why}", file=sys.stderr)
+                continue
+            for n, values in enumerate(values_list, start=1):
+                rows.append(_row(dict(zip(columns, values)), f"{part}:{n}"))
     rows.sort(key=lambda r: (r.scene, r.frame, r.instance))
     return rows
 
