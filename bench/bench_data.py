@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from sufleca.data.synthetic import make_dataset
+from sufleca.data.make import make_dataset
 
 
 def _cpu_seconds() -> float:

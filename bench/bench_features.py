@@ -53,7 +53,7 @@ def noc_summary(model, val: str) -> dict:
     if meta_path.is_file():
         min_px = int(json.loads(meta_path.read_text()).get("train_config", {}).get("min_object_pixels", 500))
     frames = list(ds)
-    crops = build_crop_set(frames, model.input_size, 0.15, 1.0, min_px, desc="val crops", progress=False,
+    crops = build_crop_set(frames, model.input_size, 0.15, context=1.0, min_object_pixels=min_px, desc="val crops", progress=False,
                            with_normals=model.inputs == "rgbn")
     r = evaluate_noc(model, crops, per_object=True)
     cat = {(f.frame_id, o.instance_id): o.category for f in frames for o in f.objects}

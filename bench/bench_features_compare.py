@@ -52,7 +52,8 @@ def train_minutes(model_path: Path) -> float | None:
 
 def run_model(name: str, model: str | None, work: Path, val: str, limit: int | None) -> dict:
     from sufleca.data.dataset import FrameDataset
-    from sufleca.eval.benchmark import Variant, make_aligner_factory, run_benchmark
+    from sufleca.eval.benchmark import make_aligner_factory, run_benchmark
+    from sufleca.eval.variants import Variant
     from sufleca.models.feature_model import load_model
 
     path = (ROOT / "src" / "sufleca" / "assets" / "default_model.pt") if model is None else Path(model).resolve()
@@ -66,7 +67,7 @@ def run_model(name: str, model: str | None, work: Path, val: str, limit: int | N
     for key, split in SPLITS.items():
         ds = FrameDataset(ROOT / split)
         t = time.perf_counter()
-        s = run_benchmark(ds, work / name / key, [full], limit=limit, aligner_factory=factory, plot=False,
+        s = run_benchmark(ds, work / name / key, variants=[full], limit=limit, aligner_factory=factory, plot=False,
                           model_label=name)["variants"]["full"]
         row[key] = s["inst_acc"]
         row[key.replace("_inst", "_cat")] = s["cat_acc"]

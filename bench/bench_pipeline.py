@@ -39,11 +39,11 @@ def run_variant(name: str, cfg: AlignerConfig, frame, meshes, model, pool_dir: P
     masks = [frame.masks == o.instance_id for o in objs]
     for m in cads:  # warm pools (built once, on disk)
         aligner.pool_for(m)
-    aligner.align_many(frame.rgb, frame.depth, frame.camera, masks[:1], cads[:1])  # warm-up (numba, caches)
+    aligner.align_many(frame.rgb, frame.depth, frame.camera, masks=masks[:1], cads=cads[:1])  # warm-up (numba, caches)
     per_stage: dict[str, list[float]] = {k: [] for k in STAGES}
     results = []
     for _ in range(REPEATS):
-        results = aligner.align_many(frame.rgb, frame.depth, frame.camera, masks, cads)
+        results = aligner.align_many(frame.rgb, frame.depth, frame.camera, masks=masks, cads=cads)
         for r in results:
             for k in STAGES:
                 per_stage[k].append(r.timings_ms.get(k, 0.0))

@@ -4,7 +4,7 @@ Problems: 256 correspondences of a ~1 m object 2-3 m in front of the camera (rot
 SO(3), overall scale 0.3-3, per-axis ratios up to 1.8 in the anisotropic cases), 1 cm Gaussian noise
 on the inliers, outliers uniform in the target's bounding box; outlier ratios 0.5, 0.8, 0.9;
 anisotropic and isotropic; 50 seeded problems each. Every method gets the same inlier threshold
-(METHOD §5.10: ``max(0.30 r96, 0.08 m)``), confidence 0.999 and at most 300,000 iterations.
+(docs/method.md step 8: ``max(0.30 r96, 0.08 m)``), confidence 0.999 and at most 300,000 iterations.
 
 - ours: ``ransac_9d`` with MAGSAC-style scoring (``scoring="magsac"``), and with the config default
   (``"msac"``) as ``ours_msac``; no match weights (uniform sampling), since the peers get none.

@@ -1,9 +1,9 @@
-"""Benchmark: render views, build and load render pools (issue #4).
+"""Benchmark: render views, build and load render pools.
 
 Measures, on this machine's GL (llvmpipe on CPU-only machines):
 - ``view_ms``: median ms per 448x448 view (RGB + depth + CAD-frame point map + instance + normals,
   read back to numpy) of a reference CAD (Poly Haven cabinet; a procedural box set when the
-  reference data is absent), over METHOD §4's six views;
+  reference data is absent), over docs/method.md step 0's six views;
 - ``view_ms_100k_faces``: the same for a ~100k-face UV sphere;
 - ``pool_build_s_per_cad``: ``build_pool`` with the training-free ``RandomProjectionFeaturizer``
   (6 views, FPS, featurisation), median over the reference CADs;

@@ -1,4 +1,4 @@
-"""Zero-shot CAD retrieval benchmark (METHOD §7): accuracy and speed on procedural furniture.
+"""Zero-shot CAD retrieval benchmark (docs/method.md, Zero-shot retrieval): accuracy and speed on procedural furniture.
 
 Library: every procedural CAD that appears in the query scenes plus distractors of the same split
 (shape seeds of the held-out "test" range), at least ``--per-category`` per category over the nine
@@ -174,7 +174,7 @@ def build(sources, feat, tcfg: TemplateConfig, icfg: IndexConfig) -> tuple[Retri
     """Build (through the on-disk path) and return the index held in memory, and the seconds taken."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        index = build_index(sources, feat, tcfg, icfg, out=Path(tmp) / "bench.idx")
+        index = build_index(sources, feat, tcfg, index_config=icfg, out=Path(tmp) / "bench.idx")
         build_s = time.perf_counter() - t0
         index.patches = np.array(index.patches)  # into memory before the folder goes
     return index, build_s
@@ -202,26 +202,26 @@ def evaluate(feat, name: str, note: str | None, queries, sources, full: bool) ->
     for img, mask, cat, cad_id, _ in queries:
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        q = describe_query(img, mask, index, feat, scfg)
-        hits = search(q, index, None, 10, scfg, timings=tm)
+        q = describe_query(img, mask, index, featurizer=feat, config=scfg)
+        hits = search(q, index, category=None, top=10, config=scfg, timings=tm)
         t_query.append(time.perf_counter() - t0)
         t_coarse.append(tm["coarse_ms"])
         t_rerank.append(tm["rerank_ms"])
         q_pooled.append(q.pooled)
         rows["index"].append(rank_of(hits, cad_id))
-        rows["gated"].append(rank_of(search(q, index, cat, 10, scfg), cad_id))
+        rows["gated"].append(rank_of(search(q, index, category=cat, top=10, config=scfg), cad_id))
         if not full:
             continue
         tb: dict[str, float] = {}
-        hits_bf = search(q, index, None, 10, bf_cfg, timings=tb)
+        hits_bf = search(q, index, category=None, top=10, config=bf_cfg, timings=tb)
         t_coarse_bf.append(tb["coarse_ms"])
         agree += [h.cad_id for h in hits] == [h.cad_id for h in hits_bf]
         rows["brute_force"].append(rank_of(hits_bf, cad_id))
-        rows["coarse_only"].append(rank_of(search(q, index, None, 10, coarse_cfg), cad_id))
-        rows["one_way"].append(rank_of(search(q, index, None, 10, one_way_cfg), cad_id))
-        rows["same_pool"].append(rank_of(search(q, index_same, None, 10, scfg), cad_id))
-        q_alt = describe_query(img, mask, index_alt, feat, scfg)
-        rows["alt_pool"].append(rank_of(search(q_alt, index_alt, None, 10, scfg), cad_id))
+        rows["coarse_only"].append(rank_of(search(q, index, category=None, top=10, config=coarse_cfg), cad_id))
+        rows["one_way"].append(rank_of(search(q, index, category=None, top=10, config=one_way_cfg), cad_id))
+        rows["same_pool"].append(rank_of(search(q, index_same, category=None, top=10, config=scfg), cad_id))
+        q_alt = describe_query(img, mask, index_alt, featurizer=feat, config=scfg)
+        rows["alt_pool"].append(rank_of(search(q_alt, index_alt, category=None, top=10, config=scfg), cad_id))
 
     acc = {k: accuracy(v) for k, v in rows.items()}
     result = {

@@ -40,12 +40,23 @@ from sufleca.models.registry import load_featurizer
 from sufleca.pipeline import Aligner, candidate_score
 from sufleca.retrieval import CadSource, build_index, retrieve
 from sufleca.retrieval.head import retrieval_featurizer
-from sufleca.types import Observation
+from sufleca.types import AlignmentResult, Observation
+from sufleca.verification import RenderOutcome
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 VERIFY_TERMS = ("total", "score", "depth_agreement", "silhouette", "coverage", "free_space")
+
+
+def verify_terms(result: AlignmentResult) -> dict:
+    """The render-and-compare terms of a candidate's chosen pose, as result.json writes them (None
+    without render-and-compare)."""
+    ver = result.verification
+    if not isinstance(ver, RenderOutcome):
+        return dict.fromkeys(VERIFY_TERMS)
+    terms = ver.score.to_dict()
+    return {"total": ver.choice_score, **{k: terms[k] for k in VERIFY_TERMS[1:]}}
 
 
 def dump_rows(rows: list[dict], path: Path) -> None:
@@ -87,7 +98,7 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
                 continue
             obs = Observation(frame.rgb, frame.depth, mask, frame.camera)
             t = time.perf_counter()
-            hits = retrieve(frame.rgb, mask, index, feat, category=o.category, top=kmax)
+            hits = retrieve(frame.rgb, mask, index, featurizer=feat, category=o.category, top=kmax)
             t_ret = (time.perf_counter() - t) * 1e3
             meshes = [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix()) for h in hits]
             results, _ = aligner.align_candidates(obs, meshes)
@@ -96,8 +107,7 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
             # every candidate's total includes the shared lifting + featurisation once
             shared = results[0].timings_ms.get("featurize", 0.0) if results else 0.0
             own = [max(tt - shared, 0.0) for tt in totals]
-            ver = [r.diagnostics.get("verification") or {} for r in results]
-            rows.append({"terms": [{k: v.get(k) for k in VERIFY_TERMS} for v in ver],
+            rows.append({"terms": [verify_terms(r) for r in results],
                          "ret_scores": [h.score for h in hits], "fit": [r.fit_score for r in results],
                          "gt": o.T_cam_from_cad, "sym": o.symmetry, "cad": Path(o.mesh_file).stem,
                          "cands": [h.cad_id for h in hits], "scores": [candidate_score(r) for r in results],

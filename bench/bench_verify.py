@@ -36,13 +36,12 @@ import numpy as np
 
 from sufleca.data.dataset import FrameDataset
 from sufleca.eval.benchmark import (
-    VARIANTS,
-    Variant,
     confidence_summary,
     make_aligner_factory,
     read_export,
     run_benchmark,
 )
+from sufleca.eval.variants import VARIANTS, Variant
 from sufleca.types import json_safe
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -120,7 +119,7 @@ def main() -> None:
         ds = FrameDataset(ROOT / path if not Path(path).is_absolute() else path)
         commands[split] = ds.make_command()
         # the benchmark's per-split summaries go to bench/results/synthetic_verify_<split>.json too
-        summary = run_benchmark(ds, work / split, variants, limit=args.limit, aligner_factory=factory,
+        summary = run_benchmark(ds, work / split, variants=variants, limit=args.limit, aligner_factory=factory,
                                 plot=not args.sweep, result_name=f"verify_{split}",
                                 results_dir=None if args.sweep or args.out else ROOT / "bench" / "results")
         for v in variants:

@@ -10,8 +10,9 @@ def export(tmp_path_factory):
     """(our FrameDataset, the ScanNet25k-layout root): 2 scenes x 2 frames of the test split with
     monocular-like depth, made once per test session."""
     from sufleca.data.dataset import FrameDataset
+    from sufleca.data.make import make_dataset
     from sufleca.data.scannet25k import export_scannet25k
-    from sufleca.data.synthetic import SceneConfig, make_dataset
+    from sufleca.data.synthetic import SceneConfig
 
     d = tmp_path_factory.mktemp("s25")
     make_dataset(d / "frames", "test", 4, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),

@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from sufleca.config import AlignerConfig, MatcherConfig, RansacConfig, VerifyConfig
+from sufleca.config import AlignerConfig, MatcherConfig, PointAgreementConfig, RansacConfig, VerifyConfig
 from sufleca.errors import ConfigError
 
 
@@ -44,18 +44,33 @@ def test_frozen():
         cfg.seed = 3  # type: ignore[misc]
 
 
-@pytest.mark.parametrize("bad", [{"turns": 3}, {"free_space_weight": -1.0}, {"refine_iters": -1},
-                                 {"max_observed_points": 8}, {"n_views": 0}])
+@pytest.mark.parametrize("bad", [{"points": {"turns": 3}}, {"points": {"free_space_weight": -1.0}},
+                                 {"points": {"refine_iters": -1}}, {"points": {"max_observed_points": 8}},
+                                 {"points": {"margin": 2.0}}, {"render": {"turns": 3}}, {"n_views": 0}])
 def test_invalid_verify_values(bad):
-    with pytest.raises(ConfigError, match=next(iter(bad))):
+    key = next(iter(bad))
+    with pytest.raises(ConfigError, match=next(iter(bad[key])) if isinstance(bad[key], dict) else key):
         VerifyConfig.from_dict(bad)
+
+
+@pytest.mark.parametrize("key", ["turns", "tau_rel", "tau_min", "margin", "free_space_weight", "refine_iters",
+                                 "max_surface_points", "max_observed_points"])
+def test_the_point_modes_keys_moved_under_verify_points(key):
+    """A key of the point-agreement mode at the top of ``verify`` (where it was) is refused with a
+    message saying where it went, also inside a whole AlignerConfig; under ``points`` it is read."""
+    with pytest.raises(ConfigError, match=rf"VerifyConfig: key '{key}' moved: .*verify\.points\.{key}"):
+        AlignerConfig.from_dict({"verify": {key: 1}})
+    value = PointAgreementConfig().to_dict()[key]
+    assert AlignerConfig.from_dict({"verify": {"points": {key: value}}}).verify.points == PointAgreementConfig()
+    assert "turns" not in VerifyConfig().to_dict() and VerifyConfig().to_dict()["points"]["turns"] == 1
 
 
 def test_verify_active_only_when_it_adds_hypotheses_or_refines():
     assert VerifyConfig().active and not VerifyConfig(enabled=False).active
     # point agreement: views, turns or the translation ICP
-    assert not VerifyConfig(mode="points", n_views=1, turns=1, refine_iters=0).active
-    assert VerifyConfig(mode="points", n_views=1, turns=1, refine_iters=3).active
+    assert not VerifyConfig(mode="points", n_views=1, points=PointAgreementConfig(turns=1, refine_iters=0)).active
+    assert VerifyConfig(mode="points", n_views=1, points=PointAgreementConfig(refine_iters=3)).active
+    assert VerifyConfig(mode="points", n_views=1, points=PointAgreementConfig(turns=2)).active
     # render-and-compare: views, turns or the refinement
     from sufleca.config import RenderCompareConfig
 

@@ -64,8 +64,9 @@ def test_shipped_model_aligns_clean_generated_scenes(tmp_path):
     for seed in range(5):
         frame, meshes = make_demo_frame(seed, "none")
         objs = [o for o in frame.objects if np.any(frame.masks == o.instance_id)]
-        res = aligner.align_many(frame.rgb, frame.depth, frame.camera, [frame.masks == o.instance_id for o in objs],
-                                 [meshes[o.instance_id] for o in objs])
+        res = aligner.align_many(frame.rgb, frame.depth, frame.camera,
+                                 masks=[frame.masks == o.instance_id for o in objs],
+                                 cads=[meshes[o.instance_id] for o in objs])
         statuses += [r.status for r in res]
         err = pose_errors([r.T_cam_from_cad if r.ok else None for r in res], [o.T_cam_from_cad for o in objs],
                           [o.symmetry for o in objs])

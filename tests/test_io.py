@@ -132,9 +132,8 @@ def test_intrinsics_file_K_keeps_the_camera_checks_and_names_the_file(tmp_path):
 def test_saved_pools_indexes_and_json_get_the_mode_open_gives(tmp_path):
     """A render pool, a pool index and ``write_json_atomic``'s JSON get 0o666 & ~umask, as ``open()``
     would give, not mkstemp's 0o600 (pools live on shared filesystems)."""
-    from sufleca.cli.pool import _write_index
     from sufleca.io import write_json_atomic
-    from sufleca.pool import PoolKey, RenderPool, load_pool, save_pool
+    from sufleca.pool import PoolKey, RenderPool, load_pool, save_pool, write_pool_index
 
     pool = RenderPool(PoolKey("w", 48, "v", "m"), np.zeros((1, 2, 4), np.float32), np.array([2], np.int32),
                       np.zeros((1, 3, 3), np.float32), np.zeros((1, 3, 4), np.float32), np.array([3], np.int32),
@@ -144,7 +143,7 @@ def test_saved_pools_indexes_and_json_get_the_mode_open_gives(tmp_path):
         try:
             d = tmp_path / f"u{umask:o}"
             d.mkdir()
-            files = [save_pool(pool, d / "p.npz"), write_json_atomic(d / "r.json", {"a": 1}), _write_index(d, {})]
+            files = [save_pool(pool, d / "p.npz"), write_json_atomic(d / "r.json", {"a": 1}), write_pool_index(d, {})]
         finally:
             os.umask(old)
         for p in files:

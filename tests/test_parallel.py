@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+import typing
 
 import numpy as np
 import pytest
@@ -14,26 +15,62 @@ import trimesh
 from processes import alive, descendants, kill_tree, wait_until
 from sufleca.errors import InputError
 from sufleca.models.registry import resolve_device
-from sufleca.parallel import run_tasks, start_ray
+from sufleca.parallel import run_tasks, start_ray, stateless
+
+DEVICE = stateless(resolve_device)
 
 
 def test_run_tasks_in_process_and_in_workers_agree_and_catch_one_line_errors():
     items = ["cpu", "banana", "cpu:0"]
-    seq = list(run_tasks(resolve_device, items))
+    seq = list(run_tasks(DEVICE, items))
     assert [i for i, _, _ in seq] == items  # in process: item order
     assert str(seq[0][1]) == "cpu" and seq[0][2] is None
     assert seq[1][1] is None and "banana" in seq[1][2] and "\n" not in seq[1][2]
-    two = sorted(run_tasks(resolve_device, items, workers=2), key=lambda r: items.index(r[0]))
+    two = sorted(run_tasks(DEVICE, items, workers=2), key=lambda r: items.index(r[0]))
     assert [(i, str(r), e) for i, r, e in two] == [(i, str(r), e) for i, r, e in seq]
-    assert list(run_tasks(resolve_device, [], workers=2)) == []
+    assert list(run_tasks(DEVICE, [], workers=2)) == []
     with pytest.raises(InputError, match="--workers must be >= 1"):
-        list(run_tasks(resolve_device, items, workers=0))
+        list(run_tasks(DEVICE, items, workers=0))
+
+
+class _Offset:
+    """A worker state: what ``init`` returned, handed to every task of that worker."""
+
+    closed: typing.ClassVar[list] = []
+
+    def __init__(self, offset):
+        import os
+
+        self.offset, self.pid = offset, os.getpid()
+
+    def close(self):
+        _Offset.closed.append(self.offset)
+
+
+def _add_offset(state, item):
+    if item < 0:
+        raise InputError(f"negative item {item}")
+    time.sleep(0.05 * (item % 3))  # finish out of order
+    return item + state.offset, state.pid
+
+
+def test_run_tasks_hands_each_worker_its_state_and_keeps_item_order_when_asked():
+    items = list(range(8)) + [-1]
+    here = list(run_tasks(_add_offset, items, init=_Offset, init_args=(100,)))
+    assert [r for _, r, _ in here[:-1]] == [(i + 100, here[0][1][1]) for i in range(8)]
+    assert here[-1][1] is None and here[-1][2] == "negative item -1"
+    assert _Offset.closed == [100]  # in this process the state is closed at the end
+    two = list(run_tasks(_add_offset, items, init=_Offset, init_args=(100,), workers=2, ordered=True))
+    assert [i for i, _, _ in two] == items  # ordered: item order, whatever finished first
+    assert [r[0] for _, r, _ in two[:-1]] == [i + 100 for i in range(8)] and two[-1][2] == "negative item -1"
+    pids = {r[1] for _, r, _ in two[:-1]}
+    assert len(pids) <= 2 and here[0][1][1] not in pids  # spawned workers, each with its own state
 
 
 def test_ray_missing_is_one_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(InputError, match=r"Ray is not installed \(pip install 'sufleca\[cluster\]'"):
-        list(run_tasks(resolve_device, ["cpu"], ray=""))
+        list(run_tasks(DEVICE, ["cpu"], ray=""))
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +100,8 @@ def _meshes(root):
 @pytest.mark.slow
 def test_ray_runs_the_same_tasks(ray_local):
     items = ["cpu", "banana", "cpu:0"]
-    got = sorted(run_tasks(resolve_device, items, workers=2, ray=""), key=lambda r: items.index(r[0]))
-    assert [(i, str(r), e) for i, r, e in got] == [(i, str(r), e) for i, r, e in run_tasks(resolve_device, items)]
+    got = sorted(run_tasks(DEVICE, items, workers=2, ray=""), key=lambda r: items.index(r[0]))
+    assert [(i, str(r), e) for i, r, e in got] == [(i, str(r), e) for i, r, e in run_tasks(DEVICE, items)]
 
 
 @pytest.mark.slow
@@ -125,8 +162,9 @@ def test_index_build_two_workers_and_ray_give_the_same_index(ray_local, tmp_path
 @pytest.mark.slow
 def test_predict_on_ray_equals_one_worker(ray_local, tmp_path):
     from sufleca.data.dataset import FrameDataset
+    from sufleca.data.make import make_dataset
     from sufleca.data.scannet25k import export_scannet25k
-    from sufleca.data.synthetic import SceneConfig, make_dataset
+    from sufleca.data.synthetic import SceneConfig
     from sufleca.predict import predict
 
     make_dataset(tmp_path / "frames", "test", 2, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),
@@ -147,8 +185,8 @@ def test_predict_on_ray_equals_one_worker(ray_local, tmp_path):
 
 _SLEEPER = """
 import sys, time
-from sufleca.parallel import run_tasks
-for _ in run_tasks(time.sleep, [60.0] * 4, workers=2):
+from sufleca.parallel import run_tasks, stateless
+for _ in run_tasks(stateless(time.sleep), [60.0] * 4, workers=2):
     pass
 """
 
@@ -156,7 +194,8 @@ for _ in run_tasks(time.sleep, [60.0] * 4, workers=2):
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 def test_workers_die_with_their_parent(sig):
     """A parent killed (even by SIGKILL) while its workers run tasks leaves no process behind: the
-    workers watch their parent (pool build, index build and predict run through run_tasks)."""
+    workers watch their parent (pool build, index build, predict, data make and the crop sets run
+    through run_tasks)."""
     proc = subprocess.Popen([sys.executable, "-c", _SLEEPER], start_new_session=True)
     below: set[int] = set()
     try:

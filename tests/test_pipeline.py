@@ -6,6 +6,7 @@ stage (lift, FPS, pool, render selection, matching, filter, RANSAC, fit score) w
 independently of the trained model.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -20,7 +21,7 @@ from sufleca.pipeline import Aligner
 from sufleca.render.mesh import Mesh
 from sufleca.render.renderer import Renderer
 from sufleca.render.views import look_at
-from sufleca.types import Camera, Observation, Transform9D
+from sufleca.types import Camera, Observation, ResizeNote, Transform9D
 
 
 def noc_coloured(mesh: Mesh) -> Mesh:
@@ -70,6 +71,9 @@ def test_recovers_known_pose(scene, aligner_factory):
     assert set(timings) == {"featurize", "render_select", "match", "filter", "ransac", "verify", "total"}
     assert timings["verify"] > 0 and sum(v for k, v in timings.items() if k != "total") <= timings["total"] + 1e-6
     assert res.diagnostics["matcher"] == "mutual_knn" and "clique_size" in res.diagnostics
+    art = res.artifacts  # the arrays stay in memory, out of result.json
+    assert len(art.correspondences) == len(art.inliers) == res.n_correspondences and art.inliers.sum() == res.n_inliers
+    assert art.X_cam.shape == (res.diagnostics["n_points"], 3) and "X_cam" not in res.to_dict()["diagnostics"]
 
 
 def test_deterministic(scene, aligner_factory):
@@ -101,59 +105,76 @@ def test_insufficient_observation_is_a_status(scene, aligner_factory):
 def test_align_many_image_mode(scene, aligner_factory):
     mesh, cam, _, out = scene
     al = aligner_factory(pool={"crop_margin": None})
-    res = al.align_many(out.rgb, out.depth, cam, [out.instance == 1, out.instance == 1], [mesh, mesh])
+    res = al.align_many(out.rgb, out.depth, cam, masks=[out.instance == 1, out.instance == 1], cads=[mesh, mesh])
     assert len(res) == 2 and all(r.status in ("ok", "too_few_matches", "ransac_failed") for r in res)
 
 
 def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_factory):
     mesh, _, T, _ = scene
-    res = aligner_factory(verify={"mode": "points", "n_views": 3, "turns": 1, "free_space_weight": 0.0, "refine_iters": 0}).align(
-        _obs(scene), mesh)
+    points = {"turns": 1, "free_space_weight": 0.0, "refine_iters": 0}
+    res = aligner_factory(verify={"mode": "points", "n_views": 3, "points": points}).align(_obs(scene), mesh)
     assert res.status == "ok", res.message
-    tried = res.diagnostics["verify"]
+    diag = res.to_dict()["diagnostics"]
+    tried = diag["verify"]
     scores = np.asarray(res.diagnostics["view_scores"])
     # the three best-scoring views, best first, each fitted
     assert [t["view"] for t in tried] == [int(v) for v in np.argsort(-scores, kind="stable")[:3]]
     ok = [t for t in tried if t["status"] == "ok"]
     kept = next(t for t in ok if t["view"] == res.view)
     # the first fitted view stands unless a later one agrees better by more than the margin
-    assert res.diagnostics["agreement"] == kept["agreement"]
+    assert diag["agreement"] == kept["agreement"] == res.verification.chosen.agreement
+    assert res.verification.view == res.view and res.confident is None and res.to_dict()["verification"] is None
     assert all(t["agreement"] <= kept["agreement"] + 0.05 for t in ok)
     if kept is not ok[0]:
         assert kept["agreement"] > ok[0]["agreement"] + 0.05
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.translation_m[0] < 0.05 and err.rotation_deg[0] < 5 and err.scale_pct[0] < 5
-    # verification off is the paper's path: no verification diagnostics
-    plain = aligner_factory(verify={"enabled": False}).align(_obs(scene), mesh).diagnostics
-    assert "verify" not in plain and "verification" not in plain
-    assert "verification" in aligner_factory().align(_obs(scene), mesh).diagnostics
+    # verification off is the paper's path: no verification outcome nor its diagnostics
+    plain = aligner_factory(verify={"enabled": False}).align(_obs(scene), mesh)
+    assert plain.verification is None and "verify" not in plain.to_dict()["diagnostics"]
+    assert plain.to_dict()["verification"] is None and plain.confident is None
+    assert aligner_factory().align(_obs(scene), mesh).verification.mode == "render"
+
+
+def test_moved_verify_keys_fail_loudly():
+    from sufleca.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"'turns' moved: .*verify\.points\.turns .*verify\.render\.turns"):
+        AlignerConfig.from_dict({"verify": {"turns": 2}})
+    with pytest.raises(ConfigError, match=r"'refine_iters' moved: .*verify\.points\.refine_iters$"):
+        AlignerConfig.from_dict({"verify": {"refine_iters": 3}})
+    assert AlignerConfig.from_dict({"verify": {"points": {"turns": 2}}}).verify.points.turns == 2
 
 
 def test_verify_falls_back_to_the_next_view_when_a_fit_fails(scene, aligner_factory, monkeypatch):
     mesh, _, T, _ = scene
     import sufleca.pipeline as pl
+    from sufleca.types import Correspondences
 
-    real = pl.Aligner._fit_view
+    real = pl.Aligner._match
     state = {"first": None}
 
-    def failing_first(self, inst, view, diag):
+    def failing_first(self, inst, view):  # step 6 finds no match on the first view fitted
         if state["first"] is None:
             state["first"] = view
-            return self._fail("too_few_matches", "forced", inst.timer, diag, view=view)
-        return real(self, inst, view, diag)
+            return Correspondences.empty()
+        return real(self, inst, view)
 
-    monkeypatch.setattr(pl.Aligner, "_fit_view", failing_first)
-    res = aligner_factory(verify={"mode": "points", "n_views": 3, "margin": 1.0}).align(_obs(scene), mesh)
+    monkeypatch.setattr(pl.Aligner, "_match", failing_first)
+    res = aligner_factory(verify={"mode": "points", "n_views": 3, "points": {"margin": 1.0}}).align(_obs(scene), mesh)
     assert res.status == "ok" and res.view != state["first"]
-    assert res.diagnostics["verify"][0] == {"view": state["first"], "status": "too_few_matches", "agreement": None}
+    verify = res.to_dict()["diagnostics"]["verify"]
+    assert verify[0] == {"view": state["first"], "status": "too_few_matches", "agreement": None}
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 10
     # render-and-compare chooses among the fits that succeeded
     state["first"] = None
     res = aligner_factory().align(_obs(scene), mesh)
     assert res.status == "ok" and res.view != state["first"]
-    assert res.diagnostics["verified_views"][0] == {"view": state["first"], "status": "too_few_matches"}
-    assert all(h["view"] != state["first"] for h in res.diagnostics["verification"]["hypotheses"])
+    data = res.to_dict()
+    assert data["diagnostics"]["verified_views"][0] == {"view": state["first"], "status": "too_few_matches"}
+    assert all(h["view"] != state["first"] for h in data["verification"]["hypotheses"])
+    assert all(h.view != state["first"] for h in res.verification.hypotheses)
 
 
 def test_matches_with_negative_similarity_still_align(scene, aligner_factory, monkeypatch):
@@ -188,30 +209,31 @@ def test_verify_turns_back_a_half_turned_fit(aligner_factory, monkeypatch):
     T = look_at(eye, mesh.center, np.array([0.0, 1.0, 0.0]))
     out = Renderer(640, 480).render(cam, [(mesh, T)], background=(90, 90, 90))
     obs = Observation(out.rgb, out.depth, out.instance == 1, cam)
-    real = pl.Aligner._fit_view
+    real = pl.Aligner._ransac
 
-    def turned_fit(self, inst, view, diag):
-        res = real(self, inst, view, diag)
-        if res.status == "ok":
+    def turned_fit(self, corr):  # step 8's pose comes out half turned
+        rr = real(self, corr)
+        if rr.status == "ok":
             surface = self.pool_for(mesh).surface_cad
-            res.T_cam_from_cad = turned_pose(res.T_cam_from_cad, 2, surface.min(axis=0), surface.max(axis=0))
-        return res
+            T = turned_pose(rr.T, 2, lo_cad=surface.min(axis=0), hi_cad=surface.max(axis=0))
+            rr = dataclasses.replace(rr, T=T, inliers=rr.inliers)
+        return rr
 
-    monkeypatch.setattr(pl.Aligner, "_fit_view", turned_fit)
+    monkeypatch.setattr(pl.Aligner, "_ransac", turned_fit)
     plain = aligner_factory(verify={"enabled": False}).align(obs, mesh)
     assert plain.status == "ok" and pose_errors(plain.T_cam_from_cad, T, "__SYM_NONE").rotation_deg[0] > 150
-    res = aligner_factory(verify={"mode": "points", "n_views": 1, "turns": 2, "free_space_weight": 1.0, "refine_iters": 5}).align(
-        obs, mesh)
-    assert res.status == "ok" and res.diagnostics["turn_deg"] == 180
-    tried = res.diagnostics["verify"]
+    points = {"turns": 2, "free_space_weight": 1.0, "refine_iters": 5}
+    res = aligner_factory(verify={"mode": "points", "n_views": 1, "points": points}).align(obs, mesh)
+    assert res.status == "ok" and res.to_dict()["diagnostics"]["turn_deg"] == 180 == res.verification.chosen.turn_deg
+    tried = res.to_dict()["diagnostics"]["verify"]
     assert [t["turn_deg"] for t in tried] == [0, 180] and tried[1]["score"] > tried[0]["score"] + 0.05
     assert tried[1]["free_space"] < tried[0]["free_space"]
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 10 and err.translation_m[0] < 0.05
     # render-and-compare (the default) turns it back too, refines it, and says it is confident
     res = aligner_factory().align(obs, mesh)
-    ver = res.diagnostics["verification"]
-    assert res.status == "ok" and ver["turn_deg"] == 180 and ver["confident"] is True
+    ver = res.to_dict()["verification"]
+    assert res.status == "ok" and ver["turn_deg"] == 180 and ver["confident"] is True and res.confident is True
     assert ver["score"] >= ver["before_refinement"]["score"] and ver["n_renders"] >= len(ver["hypotheses"])
     err = pose_errors(res.T_cam_from_cad, T, "__SYM_NONE")
     assert err.rotation_deg[0] < 3 and err.translation_m[0] < 0.02
@@ -229,7 +251,7 @@ def test_upright_prior_adds_upright_hypotheses(scene, aligner_factory):
     base = _obs(scene)
     obs = Observation(base.image, base.depth, base.mask, base.camera, up_cam=up_true)
     res = aligner_factory(verify={"render": {"tilt_weight": 1.0}}).align(obs, mesh)
-    ver = res.diagnostics["verification"]
+    ver = res.to_dict()["verification"]
     assert res.status == "ok" and np.allclose(ver["up_cam"], up_true, atol=1e-6)
     assert all(h["tilt_deg"] is not None for h in ver["hypotheses"])
     assert any(h["upright"] for h in ver["hypotheses"]) or all(h["tilt_deg"] <= 1.0 for h in ver["hypotheses"])
@@ -252,7 +274,7 @@ def test_a_frame_beyond_the_pixel_budget_aligns_at_a_reduced_resolution(scene, a
     res = aligner_factory(max_pixels=budget).align(_upscaled(scene), mesh)
     assert res.status == "ok", res.message
     size = [640, 480] if budget == 640 * 480 else [1000, 750]
-    assert res.diagnostics["resized"] == {"from": [2560, 1920], "to": size, "max_pixels": budget}
+    assert res.resized.to_dict() == {"from": [2560, 1920], "to": size, "max_pixels": budget}
     assert json.loads(res.to_json())["diagnostics"]["resized"]["to"] == size
     err = pose_errors(res.T_cam_from_cad, ref.T_cam_from_cad, "__SYM_NONE")
     assert err.translation_m[0] < 0.02 and err.rotation_deg[0] < 2 and err.scale_pct[0] < 3
@@ -267,13 +289,14 @@ def test_a_frame_within_the_pixel_budget_is_untouched(scene, aligner_factory):
     default = aligner_factory().align(_obs(scene), mesh)
     unlimited = aligner_factory(max_pixels=0).align(_obs(scene), mesh)
     np.testing.assert_array_equal(default.T_cam_from_cad.matrix(), unlimited.T_cam_from_cad.matrix())
-    assert default.fit_score == unlimited.fit_score and "resized" not in default.diagnostics
+    assert default.fit_score == unlimited.fit_score and default.resized is None
+    assert "resized" not in default.to_dict()["diagnostics"]
 
 
 def test_align_many_and_align_candidates_keep_the_budget(scene, aligner_factory):
     mesh, cam, _, out = scene
     al = aligner_factory(max_pixels=320 * 240)
-    note = {"from": [640, 480], "to": [320, 240], "max_pixels": 320 * 240}
-    many = al.align_many(out.rgb, out.depth, cam, [out.instance == 1], [mesh])
+    note = ResizeNote((640, 480), (320, 240), 320 * 240)
+    many = al.align_many(out.rgb, out.depth, cam, masks=[out.instance == 1], cads=[mesh])
     candidates, _ = al.align_candidates(_obs(scene), [mesh])
-    assert many[0].diagnostics["resized"] == candidates[0].diagnostics["resized"] == note
+    assert many[0].resized == candidates[0].resized == note

@@ -44,7 +44,7 @@ def coloured_box(extents=(0.5, 0.8, 0.3), seed=0) -> Mesh:
 
 @pytest.fixture(scope="module")
 def pool(featurizer, renderer):
-    return build_pool(coloured_box(), featurizer, CFG, renderer)
+    return build_pool(coloured_box(), featurizer, CFG, renderer=renderer)
 
 
 def assert_pools_equal(a: RenderPool, b: RenderPool):
@@ -171,27 +171,27 @@ def test_interrupted_write_leaves_no_loadable_partial_file(pool, tmp_path, monke
 
 def test_pool_cache_builds_once_and_keys_files(featurizer, renderer, tmp_path):
     mesh = coloured_box()
-    cache = PoolCache(tmp_path, featurizer, CFG, renderer)
+    cache = PoolCache(tmp_path, featurizer, CFG, renderer=renderer)
     a = cache.get(mesh)
     assert cache.n_built == 1 and cache.get(mesh) is a
     files = list(tmp_path.glob("*.npz"))
     assert len(files) == 1 and files[0].name.startswith(mesh_hash(mesh))
-    fresh = PoolCache(tmp_path, featurizer, CFG, renderer)  # a new process: reads the file
+    fresh = PoolCache(tmp_path, featurizer, CFG, renderer=renderer)  # a new process: reads the file
     assert_pools_equal(fresh.get(mesh), a)
     assert fresh.n_built == 0
-    other = PoolCache(tmp_path, RandomProjectionFeaturizer(input_size=48, dim=16, seed=2), CFG, renderer)
+    other = PoolCache(tmp_path, RandomProjectionFeaturizer(input_size=48, dim=16, seed=2), CFG, renderer=renderer)
     other.get(mesh)
     assert other.n_built == 1 and len(list(tmp_path.glob("*.npz"))) == 2
     # a corrupt cache file is rebuilt, with a warning
     files[0].write_bytes(b"garbage")
-    again = PoolCache(tmp_path, featurizer, CFG, renderer)
+    again = PoolCache(tmp_path, featurizer, CFG, renderer=renderer)
     with pytest.warns(UserWarning, match="corrupt"):
         assert_pools_equal(again.get(mesh), a)
     assert again.n_built == 1
     # a file whose key disagrees with its name is refused, never reused
     save_pool(other.get(mesh), files[0])
     with pytest.raises(StaleCacheError, match="model weights"):
-        PoolCache(tmp_path, featurizer, CFG, renderer).get(mesh)
+        PoolCache(tmp_path, featurizer, CFG, renderer=renderer).get(mesh)
 
 
 def test_default_cache_dir_reads_environment_at_call_time(monkeypatch, tmp_path):
@@ -249,6 +249,25 @@ def test_cli_pool_build_writes_pools_and_index(tmp_path, capsys):
     assert "broken.glb" in capsys.readouterr().err
 
 
+def test_build_pools_api_reports_entries_and_errors_in_mesh_order(tmp_path):
+    """``pool.build_pools``: the work of ``sufleca pool build`` as a function (the CLI only prints)."""
+    import json
+
+    from sufleca.pool import PoolKey, build_pools, load_pool
+
+    paths = _cli_meshes(tmp_path)
+    broken = tmp_path / "broken.glb"
+    broken.write_bytes(b"junk" * 20)
+    res = build_pools([broken, *paths], tmp_path / "pools", model="random", progress=False)
+    assert list(res.entries) == [str(p.resolve()) for p in paths] and list(res.errors) == [str(broken.resolve())]
+    assert "\n" not in res.errors[str(broken.resolve())]
+    index = json.loads(res.index_path.read_text())["pools"]
+    assert set(index) == set(res.entries)
+    for m, e in res.entries.items():
+        load_pool(res.out / e["pool"], expected=PoolKey.from_dict(e["key"]))
+        assert index[m]["pool"] == e["pool"]
+
+
 @pytest.mark.slow
 def test_cli_pool_build_with_worker_processes(tmp_path, capsys):
     from sufleca.cli import main
@@ -270,8 +289,8 @@ def test_surface_is_every_views_valid_points_once(pool):
 @pytest.mark.parametrize("factor", [1000.0, 0.004])
 def test_pool_of_a_cad_in_other_units_is_not_empty(featurizer, renderer, factor):
     """near/far widen with the object: a CAD in millimetres (or a tiny one) still renders every view."""
-    pool = build_pool(coloured_box().scaled(factor), featurizer, CFG, renderer)
-    reference = build_pool(coloured_box(), featurizer, CFG, renderer)
+    pool = build_pool(coloured_box().scaled(factor), featurizer, CFG, renderer=renderer)
+    reference = build_pool(coloured_box(), featurizer, CFG, renderer=renderer)
     assert (pool.n_match > 0).all()
     if factor > 1:  # at this size the views' radius offset is negligible: every view as full as before
         np.testing.assert_array_equal(pool.n_match, reference.n_match)
@@ -289,7 +308,7 @@ def test_rgbn_model_pools_are_keyed_apart_and_read_the_render_depth(tmp_path):
     renderer = Renderer(96, 96)
     try:
         mesh = coloured_box()
-        built = build_pool(mesh, model, CFG, renderer)
+        built = build_pool(mesh, model, CFG, renderer=renderer)
         assert built.key.inputs == "rgbn"
         assert (built.n_select > 0).all()
         # an rgb key that is otherwise identical names the inputs as the difference, and a
@@ -311,7 +330,7 @@ def test_rgbn_model_pools_are_keyed_apart_and_read_the_render_depth(tmp_path):
 
         renderer.render = flat_depth
         try:
-            flat = pool_mod.build_pool(mesh, model, CFG, renderer)
+            flat = pool_mod.build_pool(mesh, model, CFG, renderer=renderer)
         finally:
             renderer.render = real_render
         assert np.abs(flat.select_desc - built.select_desc).max() > 1e-3

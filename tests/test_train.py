@@ -88,12 +88,12 @@ def _cfg(data, **kw):
 
 def test_lr_schedule_points():
     total, warm = 100, 10
-    assert lr_at(0, total, warm, 1e-6, 1.1e-4, 1e-6) == pytest.approx(1e-6)
-    assert lr_at(5, total, warm, 1e-6, 1.1e-4, 1e-6) == pytest.approx(1e-6 + 0.5 * (1.1e-4 - 1e-6))
-    assert lr_at(warm, total, warm, 1e-6, 1.1e-4, 1e-6) == pytest.approx(1.1e-4)
-    assert lr_at(total - 1, total, warm, 1e-6, 1.1e-4, 1e-6) == pytest.approx(1e-6)
+    assert lr_at(0, total, warm, lr_start=1e-6, lr_peak=1.1e-4, lr_end=1e-6) == pytest.approx(1e-6)
+    assert lr_at(5, total, warm, lr_start=1e-6, lr_peak=1.1e-4, lr_end=1e-6) == pytest.approx(1e-6 + 0.5 * (1.1e-4 - 1e-6))
+    assert lr_at(warm, total, warm, lr_start=1e-6, lr_peak=1.1e-4, lr_end=1e-6) == pytest.approx(1.1e-4)
+    assert lr_at(total - 1, total, warm, lr_start=1e-6, lr_peak=1.1e-4, lr_end=1e-6) == pytest.approx(1e-6)
     mid = warm + (total - 1 - warm) / 2
-    assert lr_at(int(mid), total, warm, 1e-6, 1.1e-4, 1e-6) < 1.1e-4
+    assert lr_at(int(mid), total, warm, lr_start=1e-6, lr_peak=1.1e-4, lr_end=1e-6) < 1.1e-4
 
 
 def test_param_groups_no_decay_on_bias_and_norm():
@@ -128,10 +128,11 @@ def test_config_yaml(tmp_path):
 
 def test_unjittered_batch_is_the_pipeline_crop():
     frames = synthetic_frames(3, seed=4)
-    ctx = build_crop_set(frames, 64, 0.15, 1.3, 50, progress=False)
-    exact = build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False)
+    ctx = build_crop_set(frames, 64, 0.15, context=1.3, min_object_pixels=50, progress=False)
+    exact = build_crop_set(frames, 64, 0.15, context=1.0, min_object_pixels=50, progress=False)
     assert ctx.sources == exact.sources
-    b = augment_batch(ctx, torch.arange(len(ctx)), 64, 64, 0.0, 0.0, 0.0, torch.Generator().manual_seed(0))
+    b = augment_batch(ctx, torch.arange(len(ctx)), input_size=64, loss_size=64, jitter_scale=0.0, jitter_shift=0.0,
+                      color_jitter=0.0, generator=torch.Generator().manual_seed(0))
     # the exact crops equal what the pipeline featurises
     fr = frames[0]
     x0, y0, s = square_crop_box(fr.masks == 1, 0.15)
@@ -173,7 +174,7 @@ def test_checkpoint_round_trip_bit_exact(tmp_path):
         opt.step()
         sched.step()
     cfg = TrainConfig(model=TINY_MODEL)
-    save_checkpoint(tmp_path / "c.pt", m, opt, sched, 2, cfg, {"history": [{"epoch": 0}]})
+    save_checkpoint(tmp_path / "c.pt", m, opt, scheduler=sched, step=2, cfg=cfg, extra={"history": [{"epoch": 0}]})
     ck = load_checkpoint(tmp_path / "c.pt")
     assert ck["step"] == 2 and ck["extra"]["history"] == [{"epoch": 0}]
     for k, v in m.state_dict().items():
@@ -212,12 +213,12 @@ class _Stop(Exception):
 
 def _run_until(cfg, step, out):
     """Run the full schedule but abort right after the checkpoint at ``step`` (a simulated crash)."""
-    import sufleca.train as T
+    import sufleca.train.loop as T
     orig = T.save_checkpoint
 
-    def save_then_stop(path, model, optimizer, scheduler, s, *a, **k):
-        orig(path, model, optimizer, scheduler, s, *a, **k)
-        if s == step:
+    def save_then_stop(path, model, optimizer, **k):
+        orig(path, model, optimizer, **k)
+        if k["step"] == step:
             raise _Stop
     T.save_checkpoint = save_then_stop
     try:
@@ -250,7 +251,7 @@ def test_lr_follows_schedule_during_training(data, tmp_path, monkeypatch):
     assert all(x < y for x, y in itertools.pairwise(used[:warm + 1]))  # rising warm-up
     assert all(x >= y for x, y in itertools.pairwise(used[warm:]))  # cosine decay
     for s in (1, warm + 1, total - 2):
-        assert used[s] == pytest.approx(lr_at(s, total, warm, 1e-4, 1e-2, 1e-4))
+        assert used[s] == pytest.approx(lr_at(s, total, warm, lr_start=1e-4, lr_peak=1e-2, lr_end=1e-4))
     assert _state(res.checkpoint)["scheduler"]["last_epoch"] == total
 
 
@@ -274,14 +275,14 @@ def test_evaluate_noc_known_answer():
             lg.scatter_(2, bins[:, :, None], 50.0)
             return {"noc_logits": lg.flatten(1, 2)}
 
-    crops = build_crop_set(synthetic_frames(3, seed=7), 64, 0.15, 1.0, 50, progress=False)
+    crops = build_crop_set(synthetic_frames(3, seed=7), 64, 0.15, context=1.0, min_object_pixels=50, progress=False)
     oracle = Oracle(cfg, with_noc_head=True)
     r = evaluate_noc(oracle, crops)
     assert r["n_objects"] == len(crops) and r["median"] < 0.5 / m_bins * 3**0.5 + 0.01
     assert r["mean"] < 0.03
     oracle.rotate = True
     assert evaluate_noc(oracle, crops)["mean"] > 0.2  # NONE symmetry: a rotated answer is wrong
-    sym = build_crop_set(synthetic_frames(3, seed=7, symmetry="__SYM_ROTATE_UP_2"), 64, 0.15, 1.0, 50,
+    sym = build_crop_set(synthetic_frames(3, seed=7, symmetry="__SYM_ROTATE_UP_2"), 64, 0.15, context=1.0, min_object_pixels=50,
                          progress=False)
     assert evaluate_noc(oracle, sym)["mean"] < 0.03  # ROTATE_UP_2: the rotated answer is right
     untrained = evaluate_noc(FeatureModel(cfg, with_noc_head=True), crops)
@@ -307,7 +308,7 @@ def _ddp_rank_weights(rank, world, port, cfg, crops, out):
 
 @pytest.mark.slow
 def test_ddp_two_processes_same_weights(tmp_path):
-    crops = build_crop_set(synthetic_frames(12, seed=3), 64, 0.15, 1.3, 50, progress=False)
+    crops = build_crop_set(synthetic_frames(12, seed=3), 64, 0.15, context=1.3, min_object_pixels=50, progress=False)
     cfg = TrainConfig(model=TINY_MODEL, epochs=1, batch_size=4, lr_peak=3e-3, min_object_pixels=50,
                       num_threads=1, checkpoint_every=0, max_steps=3)
     mp.spawn(_ddp_rank_weights, args=(2, _free_port(), cfg, crops, str(tmp_path)), nprocs=2, join=True)
@@ -344,23 +345,23 @@ def test_cli_train(data, tmp_path, capsys):
 
 def test_crop_cache_round_trip(data, tmp_path):
     from sufleca.train import crop_set_from_dataset
-    a = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, cache_dir=tmp_path, progress=False)
+    a = crop_set_from_dataset(data[1], 64, 0.15, context=1.2, min_object_pixels=50, cache_dir=tmp_path, progress=False)
     files = list(tmp_path.glob("crops_*.pt"))
     assert len(files) == 1
-    b = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, cache_dir=tmp_path, progress=False)
+    b = crop_set_from_dataset(data[1], 64, 0.15, context=1.2, min_object_pixels=50, cache_dir=tmp_path, progress=False)
     assert a.sources == b.sources and a.context == b.context
     for name in ("rgb", "noc", "inst", "sym"):
         assert torch.equal(getattr(a, name).nan_to_num(7) if name == "noc" else getattr(a, name),
                            getattr(b, name).nan_to_num(7) if name == "noc" else getattr(b, name))
-    crop_set_from_dataset(data[1], 64, 0.15, 1.0, 50, cache_dir=tmp_path, progress=False)
+    crop_set_from_dataset(data[1], 64, 0.15, context=1.0, min_object_pixels=50, cache_dir=tmp_path, progress=False)
     assert len(list(tmp_path.glob("crops_*.pt"))) == 2  # other settings, other key
 
 
 @pytest.mark.slow
 def test_crop_workers_match_single_process(data):
     from sufleca.train import crop_set_from_dataset
-    one = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, workers=1, progress=False)
-    two = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, workers=2, progress=False)
+    one = crop_set_from_dataset(data[1], 64, 0.15, context=1.2, min_object_pixels=50, workers=1, progress=False)
+    two = crop_set_from_dataset(data[1], 64, 0.15, context=1.2, min_object_pixels=50, workers=2, progress=False)
     assert one.sources == two.sources
     assert torch.equal(one.rgb, two.rgb) and torch.equal(one.inst, two.inst) and torch.equal(one.sym, two.sym)
     assert torch.equal(one.noc.nan_to_num(7), two.noc.nan_to_num(7))
@@ -377,22 +378,22 @@ def test_object_crops_are_chunk_deterministic_cached_and_concatenate(data, tmp_p
     from sufleca.train import OBJECT_CHUNK, concat_crop_sets, crop_set_from_dataset, object_crop_set
 
     cfg = ObjectRenderConfig(size=64, min_object_pixels=60)
-    a = object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg, 64, 0.15, 1.2, 60, cache_dir=tmp_path, progress=False)
+    a = object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.2, min_object_pixels=60, cache_dir=tmp_path, progress=False)
     assert len(a) == OBJECT_CHUNK + 3 and a.rgb.shape[1:] == (3, 77, 77)
     # every crop is about its one object (local index 0) with annotated pixels, with the object's symmetry
     assert all(bool((a.inst[i] == 0).any()) for i in range(len(a)))
     assert set(a.sym[:, 0].tolist()) <= {1, 2, 4, 36} and (a.sym[:, 1:] == 1).all()
     # the first chunk does not depend on how many renders follow it
-    b = object_crop_set(OBJECT_CHUNK, 0, "train", cfg, 64, 0.15, 1.2, 60, progress=False)
+    b = object_crop_set(OBJECT_CHUNK, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.2, min_object_pixels=60, progress=False)
     assert torch.equal(a.rgb[:OBJECT_CHUNK], b.rgb) and torch.equal(a.inst[:OBJECT_CHUNK], b.inst)
     assert len(list(tmp_path.glob("objects_*.pt"))) == 1
-    _same_crops(a, object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg, 64, 0.15, 1.2, 60, cache_dir=tmp_path,
+    _same_crops(a, object_crop_set(OBJECT_CHUNK + 3, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.2, min_object_pixels=60, cache_dir=tmp_path,
                                    progress=False))
-    rooms = crop_set_from_dataset(data[1], 64, 0.15, 1.2, 50, progress=False)
+    rooms = crop_set_from_dataset(data[1], 64, 0.15, context=1.2, min_object_pixels=50, progress=False)
     both = concat_crop_sets(rooms, a)
     assert len(both) == len(rooms) + len(a) and both.sources[len(rooms):] == a.sources
     with pytest.raises(InputError, match="crop sets differ"):
-        concat_crop_sets(rooms, object_crop_set(4, 0, "train", cfg, 64, 0.15, 1.0, 60, progress=False))
+        concat_crop_sets(rooms, object_crop_set(4, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.0, min_object_pixels=60, progress=False))
 
 
 def test_symmetry_curriculum_floor_and_validation(data):
@@ -421,8 +422,8 @@ def test_object_crop_workers_match_single_process():
     from sufleca.train import object_crop_set
 
     cfg = ObjectRenderConfig(size=64, min_object_pixels=60)
-    one = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=1, progress=False)
-    two = object_crop_set(70, 0, "train", cfg, 64, 0.15, 1.2, 60, workers=2, progress=False)
+    one = object_crop_set(70, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.2, min_object_pixels=60, workers=1, progress=False)
+    two = object_crop_set(70, 0, "train", cfg=cfg, input_size=64, margin=0.15, context=1.2, min_object_pixels=60, workers=2, progress=False)
     _same_crops(one, two)
 
 
@@ -445,9 +446,9 @@ def test_rgbn_crops_carry_the_pipelines_normals_and_train(tmp_path):
     from sufleca.models.feature_model import FeatureModel
 
     frames = _bumpy(synthetic_frames(3, seed=4))
-    exact = build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False, with_normals=True)
+    exact = build_crop_set(frames, 64, 0.15, context=1.0, min_object_pixels=50, progress=False, with_normals=True)
     assert exact.normals is not None and exact.normals.shape == (len(exact), 3, 64, 64)
-    assert build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False).normals is None
+    assert build_crop_set(frames, 64, 0.15, context=1.0, min_object_pixels=50, progress=False).normals is None
     # the cached normals of a pipeline crop are what the model reads for that crop at run time
     model = FeatureModel(TINY_MODEL.replace(inputs="rgbn")).eval()
     fr = frames[0]
@@ -457,13 +458,14 @@ def test_rgbn_crops_carry_the_pipelines_normals_and_train(tmp_path):
     cached = exact.normals[0].float() / NORMAL_QUANT
     assert (cached - x[0, 3:]).abs().max() < 1.5 / NORMAL_QUANT
     assert float(x[0, 3:].std(dim=(1, 2)).max()) > 0.05  # the bump makes them vary
-    ctx = build_crop_set(frames, 64, 0.15, 1.3, 50, progress=False, with_normals=True)
-    b = augment_batch(ctx, torch.arange(len(ctx)), 64, 32, 0.0, 0.0, 0.3, torch.Generator().manual_seed(0))
+    ctx = build_crop_set(frames, 64, 0.15, context=1.3, min_object_pixels=50, progress=False, with_normals=True)
+    b = augment_batch(ctx, torch.arange(len(ctx)), input_size=64, loss_size=32, jitter_scale=0.0, jitter_shift=0.0,
+                      color_jitter=0.3, generator=torch.Generator().manual_seed(0))
     assert b["images"].shape == (len(ctx), 6, 64, 64)
     # colour jitter leaves the normals alone; unjittered boxes give the pipeline crop's normals
     assert (b["images"][:, 3:] - exact.normals.float() / NORMAL_QUANT).abs().mean() < 0.05
     with pytest.raises(InputError, match="normals"):
-        concat_crop_sets(exact, build_crop_set(frames, 64, 0.15, 1.0, 50, progress=False))
+        concat_crop_sets(exact, build_crop_set(frames, 64, 0.15, context=1.0, min_object_pixels=50, progress=False))
     with pytest.raises(InputError, match="inputs are 'rgb'"):
         evaluate_noc(FeatureModel(TINY_MODEL, with_noc_head=True), exact)
     # a few steps of rgbn training run and validate

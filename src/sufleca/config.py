@@ -15,7 +15,7 @@ import dataclasses
 import hashlib
 import json
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 from typing_extensions import Self
 
@@ -29,13 +29,22 @@ def _check(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class ConfigBase:
-    """Base for all configs: ``from_dict`` / ``to_dict`` / ``config_hash``."""
+    """Base for all configs: ``from_dict`` / ``to_dict`` / ``config_hash``.
+
+    ``MOVED`` (a class attribute, not a field) maps a key a section no longer has to where it went:
+    ``from_dict`` refuses such a key with a message saying so, before the unknown-key check."""
+
+    MOVED: ClassVar[Mapping[str, str]] = {}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None = None, **overrides: Any) -> Self:
-        """Build from a mapping; unknown keys raise ``ConfigError`` naming the valid ones."""
+        """Build from a mapping; unknown keys raise ``ConfigError`` naming the valid ones, moved
+        keys (``MOVED``) one naming where they went."""
         merged: dict[str, Any] = dict(data or {})
         merged.update(overrides)
+        moved = [k for k in sorted(merged) if k in cls.MOVED]
+        if moved:
+            raise ConfigError(f"{cls.__name__}: " + "; ".join(f"key {k!r} moved: {cls.MOVED[k]}" for k in moved))
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(merged) - set(fields))
         if unknown:
@@ -121,7 +130,7 @@ MATCHERS = ("nn", "mutual_nn", "mutual_knn")
 
 @dataclasses.dataclass(frozen=True)
 class MatcherConfig(ConfigBase):
-    """docs/method.md step 6 and supplement C: descriptor matching."""
+    """docs/method.md step 6: descriptor matching."""
 
     method: str = "mutual_knn"  # one of MATCHERS
     k: int = 12  # mutual k-NN neighbourhood
@@ -326,38 +335,26 @@ DEFAULT_VERIFY_TOP = 8
 
 
 @dataclasses.dataclass(frozen=True)
-class VerifyConfig(ConfigBase):
-    """Verification of the pose over several hypotheses, our addition to the paper's method;
-    ``enabled = False`` is the paper's single render selection and fit, as written.
+class PointAgreementConfig(ConfigBase):
+    """Point-agreement verification (``verification.points``), used when ``verify.mode == "points"``
+    (the previous default; docs/method.md step 10b).
 
-    ``mode = "render"`` (the default): render-and-compare of the ``n_views`` best views' fits and
-    their turns about the CAD's up axis, refinement and a confidence flag, all set in ``render``
-    (``RenderCompareConfig``, ``verification``).
+    The fits (steps 6-9) of the ``verify.n_views`` best-scoring views are each also turned about the
+    CAD's up axis by multiples of ``360 / turns`` degrees (1: none, 2: a half turn, 4: quarter turns;
+    the posed box keeps its place and size, ``turned_pose``). ``refine_iters`` > 0 moves each
+    hypothesis by translation-only ICP onto the observed points (``refine_translation``). Each scores
+    ``agreement - free_space_weight * violation``: the share of observed points within
+    ``tau = max(tau_min, tau_rel * spread)`` of the posed CAD surface (``surface_agreement``) less the
+    share of the posed surface that lies where the depth map sees through it
+    (``free_space_violation``). The best view's own pose stands unless another hypothesis scores
+    higher by more than ``margin``; ``margin = 1`` only falls back to the next views when a fit
+    fails. The scores and the refinement use even subsamples of at most ``max_surface_points`` CAD
+    surface samples (the pool's point maps) and ``max_observed_points`` lifted points."""
 
-    ``mode = "points"`` (the previous default): the fits (steps 5-11) of the ``n_views`` best-scoring
-    views, each also turned about the CAD's up axis by multiples of ``360 / turns`` degrees (1: none,
-    2: a half turn, 4: quarter turns; the posed box keeps its place and size, ``turned_pose``).
-    ``refine_iters`` > 0 moves each hypothesis by translation-only ICP onto the observed points
-    (``refine_translation``). Each scores ``agreement - free_space_weight * violation``: the share of
-    observed points within ``tau = max(tau_min, tau_rel * spread)`` of the posed CAD surface
-    (``surface_agreement``) less the share of the posed surface that lies where the depth map sees
-    through it (``free_space_violation``). The best view's own pose stands unless another hypothesis
-    scores higher by more than ``margin``; ``margin = 1`` only falls back to the next views when a
-    fit fails. The scores and the refinement use even subsamples of at most ``max_surface_points``
-    CAD surface samples (the pool's point maps) and ``max_observed_points`` lifted points.
-
-    A turned or refined pose keeps the ``fit_score`` and the ``uncertainty`` of the correspondence
-    fit it came from. ``n_views = 1`` with no turns and no refinement verifies nothing, as
-    ``enabled = False``."""
-
-    enabled: bool = True
-    mode: str = "render"
-    n_views: int = 3
-    render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
+    turns: int = 1
     tau_rel: float = 0.1
     tau_min: float = 0.02
     margin: float = 0.05
-    turns: int = 1
     free_space_weight: float = 0.0
     refine_iters: int = 0
     max_surface_points: int = 8192
@@ -365,16 +362,48 @@ class VerifyConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
-        _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
+        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
         _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
         _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
         _check(0 <= self.margin <= 1, n, "margin", self.margin, "must be in [0, 1] (1: only when a view fails)")
-        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
         _check(self.free_space_weight >= 0, n, "free_space_weight", self.free_space_weight, "must be >= 0")
         _check(self.refine_iters >= 0, n, "refine_iters", self.refine_iters, "must be >= 0")
         _check(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
         _check(self.max_surface_points >= 64, n, "max_surface_points", self.max_surface_points, "must be >= 64")
+
+
+def _moved_to_points(key: str) -> str:
+    also = (f" (render-and-compare's own is verify.render.{key})"
+            if key in {f.name for f in dataclasses.fields(RenderCompareConfig)} else "")
+    return f"the point-agreement mode's setting is now verify.points.{key}{also}"
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifyConfig(ConfigBase):
+    """Verification of the pose over several hypotheses (docs/method.md step 10), our addition to
+    the paper's method; ``enabled = False`` is the paper's single render selection and fit, as written.
+
+    The fits of the ``n_views`` best-scoring views are verified by ``mode``: ``"render"`` (the
+    default): render-and-compare of the fits and their turns about the CAD's up axis, refinement
+    and a confidence flag, all set in ``render`` (``RenderCompareConfig``); ``"points"``: point
+    agreement, set in ``points`` (``PointAgreementConfig``). A turned or refined pose keeps the
+    ``fit_score`` and the ``uncertainty`` of the correspondence fit it came from. ``n_views = 1``
+    with no turns and no refinement verifies nothing, as ``enabled = False``."""
+
+    MOVED: ClassVar[Mapping[str, str]] = {key: _moved_to_points(key) for key in (
+        "turns", "tau_rel", "tau_min", "margin", "free_space_weight", "refine_iters", "max_surface_points",
+        "max_observed_points")}
+
+    enabled: bool = True
+    mode: str = "render"
+    n_views: int = 3
+    render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
+    points: PointAgreementConfig = dataclasses.field(default_factory=PointAgreementConfig)
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        _check(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
+        _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
 
     @property
     def active(self) -> bool:
@@ -384,7 +413,7 @@ class VerifyConfig(ConfigBase):
         if self.mode == "render":
             return self.n_views > 1 or self.render.turns > 1 or (self.render.refine_top > 0
                                                                  and self.render.refine_rounds > 0)
-        return self.n_views > 1 or self.turns > 1 or self.refine_iters > 0
+        return self.n_views > 1 or self.points.turns > 1 or self.points.refine_iters > 0
 
 
 @dataclasses.dataclass(frozen=True)

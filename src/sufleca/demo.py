@@ -68,10 +68,11 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
     # seconds once; cached afterwards), which is not alignment time.
     t2 = time.perf_counter()
     if objs:
-        aligner.align_many(frame.rgb, frame.depth, frame.camera, [frame.masks == objs[0].instance_id], cads[:1])
+        aligner.align_many(frame.rgb, frame.depth, frame.camera, masks=[frame.masks == objs[0].instance_id],
+                           cads=cads[:1])
     t_warm = time.perf_counter() - t2
     results = aligner.align_many(frame.rgb, frame.depth, frame.camera,
-                                 [frame.masks == o.instance_id for o in objs], cads)
+                                 masks=[frame.masks == o.instance_id for o in objs], cads=cads)
     acc = AccuracyConfig()
     errs = pose_errors([r.T_cam_from_cad if r.ok else None for r in results],
                        [o.T_cam_from_cad for o in objs], [o.symmetry for o in objs], acc)
@@ -91,7 +92,8 @@ def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str
         "scene_s": t_scene, "pool_s": t_pools, "warmup_s": t_warm, "objects": rows,
     }
     labels = [f"{i}:{o.category}" for i, o in enumerate(objs)]
-    write_alignment_outputs(out, frame.rgb, frame.camera, results, cads, labels, payload)
+    write_alignment_outputs(out, frame.rgb, frame.camera, results=results, meshes=cads, labels=labels,
+                            payload=payload)
     echo(format_table(rows))
     echo(f"{int(correct.sum())}/{len(objs)} objects correct at 20 cm / 20° / 20%  "
          f"(scene {t_scene:.1f} s, render pools {t_pools:.1f} s, warm-up {t_warm:.1f} s)")

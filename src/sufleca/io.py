@@ -166,6 +166,18 @@ def parse_intrinsics(spec: str, width: int, height: int) -> Camera:
     return Camera(*vals, width, height)
 
 
+def read_json(path: str | Path) -> Any:
+    """The JSON value in the file ``path``; ``InputError`` in one line naming the file when it is
+    missing or not readable JSON."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{p}: file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{p}: unreadable JSON ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+
+
 def read_mapping_file(path: str | Path, what: str) -> dict:
     """The mapping in a YAML or JSON file; ``InputError`` naming ``what`` (e.g. "--config") and the
     file when it is missing, unparsable or not a mapping. An empty file is an empty mapping."""
@@ -227,16 +239,35 @@ def atomic_write(path: str | Path, mode: str = "wb", *, fsync: bool = False) -> 
         raise
 
 
-def write_json_atomic(path: str | Path, obj: Any, indent: int = 2, nan_to_null: bool = True) -> Path:
-    """``obj`` as strict JSON in ``path``, through a temporary sibling renamed into place (a reader never
-    sees a half-written file); creates the parent folder. ``nan_to_null``: NaN/inf become null
-    (``types.json_safe``); else they raise ValueError."""
+def write_text_atomic(path: str | Path, text: str, *, fsync: bool = False) -> Path:
+    """``text`` (UTF-8) in ``path`` through a temporary sibling renamed into place
+    (``atomic_write``: a reader never sees a half-written file, the file gets a plain ``open()``'s
+    mode); creates the parent folder. ``fsync``: flush the data to disk before the rename. Returns
+    the path. The one text writer of the package: JSON, CSV, parts and indexes go through it."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(json_safe(obj) if nan_to_null else obj, indent=indent, allow_nan=False) + "\n")
-    tmp.replace(p)
+    with atomic_write(p, "w", fsync=fsync) as fh:
+        fh.write(text)
     return p
+
+
+def write_bytes_atomic(path: str | Path, data: bytes, *, fsync: bool = False) -> Path:
+    """``data`` in ``path`` as ``write_text_atomic`` writes text (through ``atomic_write``); creates
+    the parent folder; returns the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(p, "wb", fsync=fsync) as fh:
+        fh.write(data)
+    return p
+
+
+def write_json_atomic(path: str | Path, obj: Any, *, indent: int = 2, nan_to_null: bool = True,
+                      sort_keys: bool = False, fsync: bool = False) -> Path:
+    """``obj`` as strict JSON (then a newline) in ``path`` through ``write_text_atomic``; creates the
+    parent folder. ``nan_to_null``: NaN/inf become null (``types.json_safe``); else they raise
+    ValueError."""
+    text = json.dumps(json_safe(obj) if nan_to_null else obj, indent=indent, allow_nan=False, sort_keys=sort_keys)
+    return write_text_atomic(path, text + "\n", fsync=fsync)
 
 
 def save_torch_atomic(obj, path: str | Path) -> Path:
@@ -246,7 +277,7 @@ def save_torch_atomic(obj, path: str | Path) -> Path:
 
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")  # one per process: ranks may write the same file
     torch.save(obj, tmp)
     tmp.replace(p)
     return p

@@ -1,22 +1,30 @@
 """One way to run independent per-item tasks: in this process, in local worker processes, or on Ray.
 
-``run_tasks(task, items, init, init_args, workers, ray)`` calls ``init(*init_args)`` once per worker
-(load the model, open a GL context) and then ``task(item)`` for every item, yielding
-``(item, result, error)`` as tasks finish (in completion order; callers that need an order sort).
-A ``SuflecaError`` raised by a task is caught in the worker and comes back as ``error`` (its
-one-line message) so that one bad item does not stop the others; anything else propagates.
+``run_tasks(task, items, init=..., init_args=..., workers=..., ray=..., ordered=...)`` calls
+``state = init(*init_args)`` once per worker (load the model, open a GL context: the worker's
+state, any object) and then ``task(state, item)`` for every item, yielding ``(item, result, error)``:
+as tasks finish, or with ``ordered=True`` in item order (for callers whose output follows the
+items: a dataset, a crop set). Without ``init`` the state is ``None``; ``stateless(fn)`` makes a
+task of a plain one-argument function. A ``SuflecaError`` raised by a task is caught in the worker
+and comes back as ``error`` (its one-line message) so that one bad item does not stop the others;
+anything else propagates.
 
-- ``workers == 1`` and no Ray: in this process, in item order.
-- ``workers > 1``: ``workers`` spawned processes (``concurrent.futures.ProcessPoolExecutor``).
+- ``workers == 1`` and no Ray: in this process, in item order; a state with a ``close()`` method
+  is closed when the run ends.
+- ``workers > 1``: ``workers`` spawned processes (``concurrent.futures.ProcessPoolExecutor``); each
+  keeps its state in this module's one slot (``_STATE``).
 - ``ray`` given (``""`` = start a local Ray instance, else a cluster address such as
-  ``ray://head:10001`` or ``auto``): ``workers`` Ray actors, each running ``init`` once; tasks are
-  handed to whichever actor is free (``ray.util.ActorPool``). Ray is an optional dependency
-  (``pip install sufleca[cluster]``); without it the error says so in one line.
+  ``ray://head:10001`` or ``auto``): ``workers`` Ray actors, each running ``init`` once and keeping
+  the state; tasks are handed to whichever actor is free (``ray.util.ActorPool``). Ray is an
+  optional dependency (``pip install sufleca[cluster]``); without it the error says so in one line.
+
+``in_worker()`` tells an ``init`` whether it runs in a worker among several (a spawned process or a
+Ray actor), where it should take one thread (``one_thread_per_worker``).
 
 Workers die with their parent: each local worker watches the process that started it and exits at
 once when it is gone (killed, even by SIGKILL), and a parent that stops early (an error, Ctrl-C,
-SIGTERM) terminates the workers it started before it returns. Ray actors are owned by the driver
-and end with it (Ray's own fate sharing).
+SIGTERM, or a caller that stops reading) terminates the workers it started before it returns. Ray
+actors are owned by the driver and end with it (Ray's own fate sharing).
 
 ``task`` and ``init`` must be module-level functions (they are pickled by reference) and items and
 results must pickle. The results never depend on which of the three ran them.
@@ -26,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import dataclasses
 import multiprocessing
 import os
 import threading
@@ -34,6 +43,9 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 from .errors import InputError, SuflecaError
+
+Task = Callable[[Any, Any], Any]  # task(state, item) -> result
+Result = tuple[Any, Any, "str | None"]  # (item, result, one-line error)
 
 
 def add_ray_argument(p: argparse.ArgumentParser) -> None:
@@ -58,11 +70,15 @@ def one_thread_per_worker() -> None:
 PARENT_POLL_S = 0.5  # how often a worker checks that its parent still runs
 
 
-def watch_parent(interval_s: float = PARENT_POLL_S) -> None:
+def watch_parent(interval_s: float = PARENT_POLL_S, parent: int | None = None) -> None:
     """In a worker process: a daemon thread that ends the process (``os._exit``) as soon as the
     process that started it is gone (its parent id changes when the parent dies, however it dies).
-    Call once, first thing in a worker's initializer."""
-    parent = os.getppid()
+    ``parent``: the id of the process that started the worker (passed by it, so that a parent
+    gone before this call is seen too); default the current parent. Call once, first thing in a
+    worker's initializer."""
+    parent = os.getppid() if parent is None else int(parent)
+    if os.getppid() != parent:
+        os._exit(1)
 
     def watch() -> None:
         while True:
@@ -73,10 +89,43 @@ def watch_parent(interval_s: float = PARENT_POLL_S) -> None:
     threading.Thread(target=watch, name="sufleca-watch-parent", daemon=True).start()
 
 
-def _init_local_worker(init: Callable[..., None] | None, init_args: Sequence[Any]) -> None:
-    watch_parent()
-    if init is not None:
-        init(*init_args)
+# The state ``init`` returned, in a spawned worker process (this process's one worker state).
+_STATE: Any = None
+_IN_WORKER = False
+
+
+def in_worker() -> bool:
+    """True in a worker process or Ray actor started by ``run_tasks``, False in the caller's process."""
+    return _IN_WORKER
+
+
+@dataclasses.dataclass(frozen=True)
+class _Stateless:
+    fn: Callable[[Any], Any]
+
+    def __call__(self, state: Any, item: Any) -> Any:
+        return self.fn(item)
+
+
+def stateless(fn: Callable[[Any], Any]) -> Task:
+    """A ``run_tasks`` task of a plain function of the item: ``stateless(fn)(state, item) = fn(item)``
+    (``fn`` module-level, pickled by reference)."""
+    return _Stateless(fn)
+
+
+def _make_state(init: Callable[..., Any] | None, init_args: Sequence[Any]) -> Any:
+    return None if init is None else init(*init_args)
+
+
+def _init_local_worker(parent: int, init: Callable[..., Any] | None, init_args: Sequence[Any]) -> None:
+    global _STATE, _IN_WORKER
+    watch_parent(parent=parent)
+    _IN_WORKER = True
+    _STATE = _make_state(init, init_args)
+
+
+def _local_task(task: Task, item: Any) -> Result:
+    return _call_guarded(task, _STATE, item)
 
 
 def stop_processes(processes: Iterable[multiprocessing.process.BaseProcess], grace_s: float = 2.0) -> None:
@@ -92,16 +141,11 @@ def stop_processes(processes: Iterable[multiprocessing.process.BaseProcess], gra
             p.join(1.0)
 
 
-def _guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, str | None]:
+def _call_guarded(task: Task, state: Any, item: Any) -> Result:
     try:
-        return task(item), None
+        return item, task(state, item), None
     except SuflecaError as exc:
-        return None, str(exc)
-
-
-def _call_guarded(task: Callable[[Any], Any], item: Any) -> tuple[Any, Any, str | None]:
-    res, err = _guarded(task, item)
-    return item, res, err
+        return item, None, str(exc)
 
 
 def ray_module() -> Any:
@@ -134,45 +178,57 @@ def start_ray(address: str, workers: int) -> Any:
 
 
 class _RayWorker:
-    """The body of one Ray actor: ``init`` once at creation, then tasks."""
+    """The body of one Ray actor: ``init`` once at creation (its state kept), then tasks."""
 
-    def __init__(self, init: Callable[..., None] | None, init_args: Sequence[Any]) -> None:
+    def __init__(self, init: Callable[..., Any] | None, init_args: Sequence[Any]) -> None:
+        global _IN_WORKER
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-        if init is not None:
-            init(*init_args)
+        _IN_WORKER = True
+        self.state = _make_state(init, init_args)
 
-    def run(self, task: Callable[[Any], Any], item: Any) -> tuple[Any, Any, str | None]:
-        return _call_guarded(task, item)
+    def run(self, task: Task, item: Any) -> Result:
+        return _call_guarded(task, self.state, item)
 
 
-def run_tasks(task: Callable[[Any], Any], items: Iterable[Any], init: Callable[..., None] | None = None,
-              init_args: Sequence[Any] = (), workers: int = 1,
-              ray: str | None = None) -> Iterator[tuple[Any, Any, str | None]]:
-    """Run ``task`` on every item (see the module docstring); yields ``(item, result, error)``."""
+def run_tasks(task: Task, items: Iterable[Any], *, init: Callable[..., Any] | None = None,
+              init_args: Sequence[Any] = (), workers: int = 1, ray: str | None = None,
+              ordered: bool = False) -> Iterator[Result]:
+    """Run ``task(state, item)`` on every item (see the module docstring); yields
+    ``(item, result, error)``, in item order with ``ordered`` (always so in this process)."""
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
     items = list(items)
     if ray is not None:
-        yield from _run_ray(task, items, init, init_args, workers, ray)
+        yield from _run_ray(task, items, init, init_args, workers, ray, ordered)
     elif workers == 1:
-        if init is not None:
-            init(*init_args)
-        for item in items:
-            yield _call_guarded(task, item)
+        yield from _run_here(task, items, init, init_args)
     elif items:
-        yield from _run_local(task, items, init, init_args, workers)
+        yield from _run_local(task, items, init, init_args, workers, ordered)
 
 
-def _run_local(task: Callable[[Any], Any], items: list[Any], init: Callable[..., None] | None,
-               init_args: Sequence[Any], workers: int) -> Iterator[tuple[Any, Any, str | None]]:
+def _run_here(task: Task, items: list[Any], init: Callable[..., Any] | None,
+              init_args: Sequence[Any]) -> Iterator[Result]:
+    state = _make_state(init, init_args)
+    try:
+        for item in items:
+            yield _call_guarded(task, state, item)
+    finally:
+        close = getattr(state, "close", None)
+        if callable(close):
+            close()
+
+
+def _run_local(task: Task, items: list[Any], init: Callable[..., Any] | None, init_args: Sequence[Any],
+               workers: int, ordered: bool) -> Iterator[Result]:
     ctx = multiprocessing.get_context("spawn")
     before = set(multiprocessing.active_children())
     ex = concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=ctx,
-                                                initializer=_init_local_worker, initargs=(init, tuple(init_args)))
+                                                initializer=_init_local_worker,
+                                                initargs=(os.getpid(), init, tuple(init_args)))
     finished = False
     try:
-        futures = [ex.submit(_call_guarded, task, item) for item in items]
-        for fut in concurrent.futures.as_completed(futures):
+        futures = [ex.submit(_local_task, task, item) for item in items]
+        for fut in futures if ordered else concurrent.futures.as_completed(futures):
             yield fut.result()
         finished = True
     finally:
@@ -183,8 +239,8 @@ def _run_local(task: Callable[[Any], Any], items: list[Any], init: Callable[...,
             stop_processes(set(multiprocessing.active_children()) - before)
 
 
-def _run_ray(task: Callable[[Any], Any], items: list[Any], init: Callable[..., None] | None,
-             init_args: Sequence[Any], workers: int, address: str) -> Iterator[tuple[Any, Any, str | None]]:
+def _run_ray(task: Task, items: list[Any], init: Callable[..., Any] | None, init_args: Sequence[Any],
+             workers: int, address: str, ordered: bool) -> Iterator[Result]:
     if not items:
         return
     ray = start_ray(address, workers)
@@ -194,7 +250,8 @@ def _run_ray(task: Callable[[Any], Any], items: list[Any], init: Callable[..., N
     actors = [actor_cls.remote(init, tuple(init_args)) for _ in range(min(workers, len(items)))]
     try:
         pool = ActorPool(actors)
-        yield from pool.map_unordered(lambda actor, item: actor.run.remote(task, item), items)
+        run = pool.map if ordered else pool.map_unordered
+        yield from run(lambda actor, item: actor.run.remote(task, item), items)
     finally:
         for a in actors:
             ray.kill(a)

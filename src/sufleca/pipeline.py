@@ -1,10 +1,12 @@
-"""The Aligner: docs/method.md composed, each stage chosen by ``AlignerConfig``.
+"""The Aligner: docs/method.md's steps 0-10 composed, each stage chosen by ``AlignerConfig``.
 
 ::
 
-    depth + mask ──lift/clean──> X_cam ──FPS──> targets ──featurise──> descriptors
-    CAD ──render pool (cached)──> 6 views ──render selection──> V* ──match──> correspondences
-    ──scale mode / consensus graph / max clique / gate──> filtered ──9D RANSAC + refit──> T, S_fit
+    depth + mask ──1 lift/clean──> X_cam ──3 FPS──> targets ──4 featurise──> descriptors
+    CAD ──2 scale check──> 0 render pool (cached) ──5 render selection──> ranked views
+    per view: ──6 match──> ──7 scale mode / consensus graph / max clique / gate──>
+              ──8 9D RANSAC + refit──> ──9 fit score──> fit
+    fits of the ranked views ──10 verification.verify──> T_cam_from_cad, AlignmentResult
 
 Only this object holds state (the feature model and the pool cache); every stage is a pure
 function of the packages below it. An ablation is a config change: ``matcher.method`` picks NN,
@@ -25,27 +27,29 @@ import numpy as np
 
 from .config import AlignerConfig
 from .errors import InputError
-from .geometry.cleaning import lift_and_clean
-from .geometry.fit_score import fit_score, pose_covariance
+from .geometry.cleaning import LiftResult, lift_and_clean
+from .geometry.fit_score import PoseUncertainty, fit_score, pose_covariance
 from .geometry.gravity import estimate_up
 from .geometry.resize import ResizedFrame, resize_frame, size_within_budget
-from .geometry.sampling import even_subsample, fps
-from .geometry.verify import (
-    agreement_threshold,
-    free_space_violation,
-    refine_translation,
-    surface_agreement,
-    turned_pose,
-)
-from .matching.consistency import filter_correspondences
+from .geometry.sampling import fps
+from .matching.consistency import FilterInfo, filter_correspondences
 from .matching.matchers import match
 from .matching.view_selection import select_view
 from .models.base import DenseFeaturizer, sample_feature_map
 from .pool import PoolCache, RenderPool, default_cache_dir
 from .render.mesh import Mesh, load_mesh
-from .robust.ransac import ransac_9d
-from .types import AlignmentResult, Camera, Observation
-from .verification import crop_view, verify_render
+from .robust.ransac import RansacResult, ransac_9d
+from .types import (
+    AlignmentArtifacts,
+    AlignmentResult,
+    Camera,
+    Correspondences,
+    Observation,
+    ResizeNote,
+    Transform9D,
+    VerificationOutcome,
+)
+from .verification import FittedView, verify
 
 CadLike = Mesh | str | Path
 MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
@@ -88,45 +92,70 @@ class _Timer:
         out["total"] = (time.perf_counter() - self._start) * 1e3
         return out
 
+    def fork(self) -> _Timer:
+        """A timer that goes on from this one's stage times as if they had just been spent: its
+        total is those times plus what it times itself, never the time since this one's last lap
+        (one per candidate CAD: no candidate counts the time spent on the candidates before it)."""
+        t = _Timer()
+        t.ms = dict(self.ms)
+        t._start = t._t0 - sum(self.ms.values()) / 1e3
+        return t
+
 
 @dataclasses.dataclass
 class _Instance:
-    """What the stages after render selection share about one instance: the observation and its CAD
-    (mesh, render pool and the pool's views as (select descriptors, match points, match descriptors)),
-    the descriptors (N,D) at the FPS-ordered target points q_all (N,3, camera frame), every lifted
-    point X_cam (M,3) and the stage timer."""
+    """The state of one instance, filled by the steps in order (docs/method.md; None until its step
+    has run). Shared by candidate CADs up to step 4 (``fork`` gives each its own copy and timer).
+
+    obs: the observation; timer: its stage times; lifted: step 1 (``X_cam`` (M,3) camera frame,
+    ``pixels`` (M,2), ``n_mask_pixels``); targets, target_pixels: step 3's FPS-ordered target points
+    (N,3) camera frame and their pixels (N,2); desc: step 4's descriptors (N,D) float32 at them.
+    For one CAD: mesh; scale_ratio: step 2; pool and pool_ms: step 0 and the time it took (left out
+    of the stage times); view_scores (n_views,) and selected: step 5."""
 
     obs: Observation
-    mesh: Mesh
-    pool: RenderPool
-    views: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
-    desc: np.ndarray
-    q_all: np.ndarray
-    X_cam: np.ndarray
     timer: _Timer
+    lifted: LiftResult | None = None
+    targets: np.ndarray | None = None
+    target_pixels: np.ndarray | None = None
+    desc: np.ndarray | None = None
+    mesh: Mesh | None = None
+    scale_ratio: float | None = None
+    pool: RenderPool | None = None
+    pool_ms: float | None = None
+    view_scores: np.ndarray | None = None
+    selected: int | None = None
+
+    def fork(self) -> _Instance:
+        """The same instance with its own timer (``_Timer.fork``), for one more candidate CAD."""
+        return dataclasses.replace(self, timer=self.timer.fork())
 
 
-@dataclasses.dataclass
-class _Observed:
-    """One instance after lifting, sampling and featurisation (shared by candidate CADs): the
-    observation, descriptors (N,D) at the FPS-ordered points q_all (N,3), all lifted points X_cam
-    (M,3), the diagnostics so far and the timer."""
+@dataclasses.dataclass(frozen=True)
+class _ViewFit:
+    """Steps 6-9 on one pool view: how far they got and what they gave.
 
-    obs: Observation
-    desc: np.ndarray
-    q_all: np.ndarray
-    X_cam: np.ndarray
-    diag: dict[str, Any]
-    timer: _Timer
+    status: "ok" or the failure status (``message`` says why); n_matches: step 6's matches;
+    filter_info: step 7's ``FilterInfo`` (None when the filter is disabled or was not reached);
+    corr: the correspondences that went on (after step 7 once it ran; their count is
+    ``n_correspondences``); ransac: step 8's ``RansacResult`` (None when not reached); inliers
+    (len(corr),) bool, fit_score and uncertainty: step 9 (when "ok")."""
 
-    def copy(self) -> _Observed:
-        """The same observation with its own diagnostics and timer (one per candidate CAD): the
-        candidate's total is the shared observation's stage times plus its own, never the time
-        spent on the candidates before it."""
-        t = _Timer()
-        now = time.perf_counter()
-        t.ms, t._t0, t._start = dict(self.timer.ms), now, now - sum(self.timer.ms.values()) / 1e3
-        return dataclasses.replace(self, diag=dict(self.diag), timer=t)
+    view: int
+    status: str
+    n_matches: int
+    corr: Correspondences
+    message: str = ""
+    filtered: bool = False
+    filter_info: FilterInfo | None = None
+    ransac: RansacResult | None = None
+    inliers: np.ndarray | None = None
+    fit_score: float | None = None
+    uncertainty: PoseUncertainty | None = None
+
+    @property
+    def T_cam_from_cad(self) -> Transform9D | None:
+        return self.ransac.T if self.status == "ok" and self.ransac is not None else None
 
 
 def candidate_score(result: AlignmentResult) -> float:
@@ -134,11 +163,9 @@ def candidate_score(result: AlignmentResult) -> float:
     not align): the render-and-compare total, else the point-agreement score, else the fit score."""
     if not result.ok:
         return -math.inf
-    ver = result.diagnostics.get("verification")
-    if isinstance(ver, dict) and ver.get("total") is not None:
-        return float(ver["total"])
-    if result.diagnostics.get("verify_score") is not None:
-        return float(result.diagnostics["verify_score"])
+    ver = result.verification
+    if ver is not None and ver.choice_score is not None:
+        return float(ver.choice_score)
     return float(result.fit_score) if result.fit_score is not None and math.isfinite(result.fit_score) else -math.inf
 
 
@@ -152,6 +179,28 @@ class Aligner:
         pool_cache: a ``PoolCache``, a folder for one, or ``None`` for the user cache folder
             (``pool.default_cache_dir()``). Render pools are built on first use of a CAD.
         device: torch device for the feature model when ``model`` is a name or path.
+
+    One method per step of docs/method.md, run in this order (steps 1, 3 and 4 once per instance,
+    shared by candidate CADs; the rest per CAD; steps 6-9 once per fitted view):
+
+    ====  ===================  ==========================================================
+    step  method               what
+    ====  ===================  ==========================================================
+    1     ``_lift``            lift the masked depth and clean it
+    3     ``_sample``          farthest point sampling of the target points
+    4     ``_describe``        descriptors at the sampled points
+    2     ``_check_scale``     a scale the 9D fit may take exists (the CAD's units)
+    0     ``_get_pool``        the CAD's render pool (cached; left out of the timings)
+    5     ``_select_view``     render selection (and the ranking of the other views)
+    6     ``_match``           matching against one view
+    7     ``_filter``          scale mode, consensus graph, bounded maximum clique, gate
+    8     ``_ransac``          9D RANSAC and refit
+    9     ``_fit_score``       fit score and pose uncertainty over the inliers
+    10    ``_verify``          ``verification.verify`` over the fits of the ranked views
+    ====  ===================  ==========================================================
+
+    ``_fit_view`` runs steps 6-9 on one view; ``_result`` turns the instance's state and the
+    kept fit into the ``AlignmentResult`` (the only place its diagnostics are composed).
     """
 
     def __init__(self, config: AlignerConfig | None = None, model: DenseFeaturizer | str | None = None,
@@ -181,10 +230,10 @@ class Aligner:
     def align(self, observation: Observation, cad: CadLike) -> AlignmentResult:
         """Align ``cad`` to the instance ``observation.mask`` of ``observation.image``."""
         return self.align_many(observation.image, observation.depth, observation.camera,
-                               [observation.mask], [cad], [observation.detection_score],
-                               up_cam=observation.up_cam)[0]
+                               masks=[observation.mask], cads=[cad],
+                               detection_scores=[observation.detection_score], up_cam=observation.up_cam)[0]
 
-    def align_many(self, image: np.ndarray, depth: np.ndarray, camera: Camera,
+    def align_many(self, image: np.ndarray, depth: np.ndarray, camera: Camera, *,
                    masks: Sequence[np.ndarray], cads: Sequence[CadLike],
                    detection_scores: Sequence[float] | None = None,
                    up_cam: np.ndarray | None = None) -> list[AlignmentResult]:
@@ -200,8 +249,7 @@ class Aligner:
             raise InputError(f"align_many: {len(masks)} masks but {len(cads)} CADs")
         (image, depth, masks, camera), resized = self._within_budget(image, depth, masks, camera)
         scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
-        vcfg = self.config.verify
-        if up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright and masks:
+        if up_cam is None and self._wants_up() and masks:
             up_cam = estimate_up(depth, camera)  # once per image: the scene's up, for the upright prior
         observations = [Observation(image, depth, m, camera, s, up_cam) for m, s in zip(masks, scores)]
         fmap = None
@@ -215,47 +263,12 @@ class Aligner:
             fmap_ms = (time.perf_counter() - t0) * 1e3 / len(observations)
         results = []
         for obs, cad in zip(observations, cads):
-            res = self._align_one(obs, self._mesh(cad), fmap)
+            seen = self._observe(obs, fmap)
+            res = seen if isinstance(seen, AlignmentResult) else self._align_cad(seen, self._mesh(cad))
             res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + fmap_ms
             res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + fmap_ms
-            if resized is not None:
-                res.diagnostics["resized"] = dict(resized)
-            results.append(res)
+            results.append(res if resized is None else dataclasses.replace(res, resized=resized))
         return results
-
-    def pool_for(self, cad: CadLike) -> RenderPool:
-        """The (cached) render pool of a CAD."""
-        return self.pools.get(self._mesh(cad))
-
-    # ------------------------------------------------------------------ stages
-    def _within_budget(self, image: np.ndarray, depth: np.ndarray, masks: Sequence[np.ndarray],
-                       camera: Camera) -> tuple[ResizedFrame, dict[str, Any] | None]:
-        """The frame at the resolution ``config.max_pixels`` allows (``geometry.resize``) and the
-        diagnostic ``{"from": [W, H], "to": [W', H'], "max_pixels": N}`` that says so; the frame
-        itself and None when it is within the budget (or its arrays disagree with the camera's
-        size or the types ``Observation`` wants: it refuses them in one line)."""
-        W, H = camera.width, camera.height
-        size = size_within_budget(W, H, self.config.max_pixels)
-        image = np.asarray(image)
-        valid = (image.shape == (H, W, 3) and image.dtype == np.uint8 and np.shape(depth) == (H, W)
-                 and all(np.shape(m) == (H, W) for m in masks))
-        if size == (W, H) or not valid:
-            return ResizedFrame(image, depth, list(masks), camera), None
-        frame = resize_frame(image, np.asarray(depth), masks, camera=camera, width=size[0], height=size[1])
-        return frame, {"from": [W, H], "to": list(size), "max_pixels": int(self.config.max_pixels)}
-
-    def _mesh(self, cad: CadLike) -> Mesh:
-        if isinstance(cad, Mesh):
-            return cad
-        key = str(Path(cad).resolve())
-        if key not in self._meshes:
-            self._meshes[key] = load_mesh(cad)
-        return self._meshes[key]
-
-    def _fail(self, status: str, message: str, timer: _Timer, diag: dict[str, Any],
-              **kw: Any) -> AlignmentResult:
-        return AlignmentResult(status, timings_ms=timer.total(), config_hash=self.config_hash,
-                               message=message, diagnostics=diag, **kw)
 
     def align_candidates(self, observation: Observation, cads: Sequence[CadLike]) -> tuple[list[AlignmentResult], int | None]:
         """Align each of several candidate CADs to one instance and choose the one that explains it.
@@ -273,15 +286,13 @@ class Aligner:
         (image, depth, masks, camera), resized = self._within_budget(obs.image, obs.depth, [obs.mask], obs.camera)
         if resized is not None:
             obs = dataclasses.replace(obs, image=image, depth=depth, mask=masks[0], camera=camera)
-        vcfg = self.config.verify
-        if obs.up_cam is None and vcfg.active and vcfg.mode == "render" and vcfg.render.upright:
+        if obs.up_cam is None and self._wants_up():
             obs = dataclasses.replace(obs, up_cam=estimate_up(obs.depth, obs.camera))
         seen = self._observe(obs, None)
-        results = [seen if isinstance(seen, AlignmentResult) else self._align_observed(seen.copy(), self._mesh(c))
+        results = [seen if isinstance(seen, AlignmentResult) else self._align_cad(seen.fork(), self._mesh(c))
                    for c in cads]
         if resized is not None:
-            for r in results:
-                r.diagnostics["resized"] = dict(resized)
+            results = [dataclasses.replace(r, resized=resized) for r in results]
         best, best_key = None, -math.inf
         for i, r in enumerate(results):
             key = candidate_score(r)
@@ -289,196 +300,239 @@ class Aligner:
                 best, best_key = i, key
         return results, best
 
-    def _observe(self, obs: Observation, fmap: Any) -> _Observed | AlignmentResult:
-        """Steps 1-3 of one instance: lift and clean the masked depth, FPS, descriptors at the sampled
-        pixels (from ``fmap`` when the whole image was featurised, else the instance's crop); or the
-        failure result when too few points remain."""
-        cfg = self.config
-        diag: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
-        timer = _Timer()
+    def pool_for(self, cad: CadLike) -> RenderPool:
+        """The (cached) render pool of a CAD."""
+        return self.pools.get(self._mesh(cad))
 
-        # 1. lift masked depth and clean it
-        lifted = lift_and_clean(obs.depth, obs.mask, obs.camera, cfg.lift)
-        diag["n_mask_pixels"] = int(lifted.n_mask_pixels)
-        diag["n_points"] = len(lifted.X_cam)
-        if lifted.status is not None:
-            timer.lap("featurize")
-            return self._fail(lifted.status, f"{lifted.n_mask_pixels} mask pixels, {len(lifted.X_cam)} "
-                              "valid points after cleaning", timer, diag)
-        # 3. FPS: the first n_select of the FPS order are themselves an FPS of that size
-        order = fps(lifted.X_cam, cfg.sampling.n_target, seed=cfg.sampling.seed)
-        q_all = lifted.X_cam[order]
-        pix = lifted.pixels[order]
-        # 2. descriptors at the sampled pixels
+    # ------------------------------------------------------------------ frame, CAD
+    def _wants_up(self) -> bool:
+        """Whether verification needs the scene's up direction (the upright prior of render mode)."""
+        v = self.config.verify
+        return v.active and v.mode == "render" and v.render.upright
+
+    def _within_budget(self, image: np.ndarray, depth: np.ndarray, masks: Sequence[np.ndarray],
+                       camera: Camera) -> tuple[ResizedFrame, ResizeNote | None]:
+        """The frame at the resolution ``config.max_pixels`` allows (``geometry.resize``) and the
+        ``ResizeNote`` that says so; the frame itself and None when it is within the budget (or its
+        arrays disagree with the camera's size or the types ``Observation`` wants: it refuses them
+        in one line)."""
+        W, H = camera.width, camera.height
+        size = size_within_budget(W, H, self.config.max_pixels)
+        image = np.asarray(image)
+        valid = (image.shape == (H, W, 3) and image.dtype == np.uint8 and np.shape(depth) == (H, W)
+                 and all(np.shape(m) == (H, W) for m in masks))
+        if size == (W, H) or not valid:
+            return ResizedFrame(image, depth, list(masks), camera), None
+        frame = resize_frame(image, np.asarray(depth), masks, camera=camera, width=size[0], height=size[1])
+        return frame, ResizeNote((W, H), (int(size[0]), int(size[1])), int(self.config.max_pixels))
+
+    def _mesh(self, cad: CadLike) -> Mesh:
+        if isinstance(cad, Mesh):
+            return cad
+        key = str(Path(cad).resolve())
+        if key not in self._meshes:
+            self._meshes[key] = load_mesh(cad)
+        return self._meshes[key]
+
+    # ------------------------------------------------------------------ per instance: steps 1, 3, 4
+    def _observe(self, obs: Observation, fmap: Any) -> _Instance | AlignmentResult:
+        """Steps 1, 3 and 4 of one instance (shared by its candidate CADs); the failure result when
+        too few points remain after step 1."""
+        inst = _Instance(obs, _Timer())
+        inst.lifted = self._lift(inst)
+        if inst.lifted.status is not None:
+            inst.timer.lap("featurize")
+            return self._result(inst, status=inst.lifted.status,
+                                message=f"{inst.lifted.n_mask_pixels} mask pixels, {len(inst.lifted.X_cam)} "
+                                        "valid points after cleaning")
+        inst.targets, inst.target_pixels = self._sample(inst)
+        inst.desc = self._describe(inst, fmap)
+        inst.timer.lap("featurize")
+        return inst
+
+    def _lift(self, inst: _Instance) -> LiftResult:
+        """Step 1: lift the masked depth to camera-frame points and clean them (``lift``)."""
+        return lift_and_clean(inst.obs.depth, inst.obs.mask, inst.obs.camera, self.config.lift)
+
+    def _sample(self, inst: _Instance) -> tuple[np.ndarray, np.ndarray]:
+        """Step 3: the FPS-ordered target points (N,3) camera frame and their pixels (N,2); the
+        first ``sampling.n_select`` of that order are themselves an FPS of that size."""
+        assert inst.lifted is not None
+        order = fps(inst.lifted.X_cam, self.config.sampling.n_target, seed=self.config.sampling.seed)
+        return inst.lifted.X_cam[order], inst.lifted.pixels[order]
+
+    def _describe(self, inst: _Instance, fmap: Any) -> np.ndarray:
+        """Step 4: descriptors (N,D) float32 at the target pixels, from ``fmap`` when the whole image
+        was featurised (``pool.crop_margin`` None), else from the instance's crop."""
+        obs, pix = inst.obs, inst.target_pixels
         if fmap is not None:
             import torch
 
             with torch.no_grad():
                 desc = sample_feature_map(fmap, pix, obs.camera.width, obs.camera.height).cpu().numpy()
         else:
-            desc = self.model.featurize_points(obs.image, pix, crop_mask=obs.mask,
-                                               crop_margin=cfg.pool.crop_margin, depth=obs.depth, camera=obs.camera)
-        timer.lap("featurize")
-        return _Observed(obs, np.ascontiguousarray(desc, dtype=np.float32), q_all, lifted.X_cam, diag, timer)
+            desc = self.model.featurize_points(obs.image, pix, crop_mask=obs.mask, crop_margin=self.config.pool.crop_margin,
+                                               depth=obs.depth, camera=obs.camera)
+        return np.ascontiguousarray(desc, dtype=np.float32)
 
-    def _align_one(self, obs: Observation, mesh: Mesh, fmap: Any) -> AlignmentResult:
-        seen = self._observe(obs, fmap)
-        return seen if isinstance(seen, AlignmentResult) else self._align_observed(seen, mesh)
+    # ------------------------------------------------------------------ per CAD: steps 2, 0, 5, 10
+    def _align_cad(self, inst: _Instance, mesh: Mesh) -> AlignmentResult:
+        """Steps 2, 0, 5, then 6-9 on the selected view (no verification) or on the ranked views and
+        step 10, for one CAD."""
+        inst.mesh = mesh
+        failure = self._check_scale(inst)
+        if failure is not None:
+            return self._result(inst, status="scale_out_of_range", message=failure)
+        inst.timer.lap("featurize")
+        inst.pool, inst.pool_ms = self._get_pool(inst)
+        ranked = self._select_view(inst)
+        inst.timer.lap("render_select")
+        if not self.config.verify.active:
+            return self._result(inst, self._fit_view(inst, ranked[0]))
+        return self._verify(inst, [self._fit_view(inst, v) for v in ranked])
 
-    def _align_observed(self, seen: _Observed, mesh: Mesh) -> AlignmentResult:
-        """Steps 4-12 for one CAD: unit check, pool, render selection, fit(s) and verification."""
-        cfg = self.config
-        obs, diag, timer, X_cam = seen.obs, seen.diag, seen.timer, seen.X_cam
-        # the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in millimetres)
-        ratio = observed_extent(X_cam) / mesh.largest_extent
-        diag["scale_ratio"] = float(ratio)
-        if not (cfg.ransac.min_scale / SCALE_SLACK <= ratio <= cfg.ransac.max_scale * SCALE_SLACK):
-            return self._fail("scale_out_of_range", f"the observed object spans {observed_extent(X_cam):.3g} m "
-                              f"but the CAD {mesh.largest_extent:.3g} units: a scale near {ratio:.3g} is outside "
-                              f"[{cfg.ransac.min_scale:g}, {cfg.ransac.max_scale:g}]; is the CAD in other units "
-                              "(millimetres: scale it by 0.001)?", timer, diag)
-        # the render pool (built on a CAD's first use) is offline work: timed apart from the stages
-        timer.lap("featurize")
-        pool = self.pools.get(mesh)
-        diag["pool_ms"] = timer.exclude()
-
-        # 4. render selection over the pool's views (and, with verify.n_views > 1, the runners-up)
-        desc = seen.desc
-        n_sel = min(cfg.sampling.n_select, len(desc))
-        views = [pool.view(v) for v in range(pool.n_views)]
-        best, view_scores = select_view(desc[:n_sel], [v[0] for v in views])
-        diag["view_scores"] = [float(x) for x in view_scores]
-        timer.lap("render_select")
-        inst = _Instance(obs, mesh, pool, views, desc, seen.q_all, X_cam, timer)
-        if not cfg.verify.active:
-            return self._fit_view(inst, best, diag)
-        # stable order: higher score first, ties by the lower index (the same V* as select_view)
-        ranked = [best] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
-        ranked = ranked[: min(cfg.verify.n_views, len(views))]
-        if cfg.verify.mode == "render":
-            return self._verify_render(inst, ranked, diag)
-        return self._verify_points(inst, ranked, diag)
-
-    def _verify_render(self, inst: _Instance, ranked: Sequence[int], diag: dict[str, Any]) -> AlignmentResult:
-        """Fit the ranked views, then keep the render-and-compare choice among their turned and refined
-        poses (``verification.verify_render``); ``result.diagnostics["verification"]`` says what won."""
-        rcfg = self.config.verify.render
-        fits = [self._fit_view(inst, v, dict(diag)) for v in ranked]
-        ok = [(v, r) for v, r in zip(ranked, fits) if r.status == "ok" and r.T_cam_from_cad is not None]
-        if not ok:
-            inst.timer.lap("verify")
-            out = fits[0]
-            out.timings_ms = inst.timer.total()
-            return out
-        view = crop_view(inst.obs.mask, inst.obs.depth, inst.obs.camera, rcfg.size, rcfg.crop_margin)
+    def _check_scale(self, inst: _Instance) -> str | None:
+        """Step 2: the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in
+        millimetres); records the ratio, returns the failure message or None."""
         r = self.config.ransac
-        up = inst.obs.up_cam  # given, or estimated per image by align_many when rcfg.upright
-        outcome = verify_render(inst.mesh, [(v, res.T_cam_from_cad) for v, res in ok], view, inst.X_cam, rcfg,
-                                (r.min_scale, r.max_scale, r.max_aspect), up_cam=up)
-        assert outcome is not None
-        source = dict(ok)[outcome.chosen.view]  # the correspondence fit the chosen pose came from
-        out = dataclasses.replace(source, T_cam_from_cad=outcome.T_cam_from_cad, diagnostics=dict(source.diagnostics))
-        out.diagnostics["verification"] = outcome.to_dict()
-        out.diagnostics["confident"] = outcome.confident
-        out.diagnostics["turn_deg"] = outcome.chosen.turn_deg
-        out.diagnostics["verified_views"] = [{"view": int(v), "status": res.status} for v, res in zip(ranked, fits)]
-        inst.timer.lap("verify")
-        out.timings_ms = inst.timer.total()
-        return out
+        extent = observed_extent(inst.lifted.X_cam)
+        ratio = extent / inst.mesh.largest_extent
+        inst.scale_ratio = float(ratio)
+        if r.min_scale / SCALE_SLACK <= ratio <= r.max_scale * SCALE_SLACK:
+            return None
+        return (f"the observed object spans {extent:.3g} m but the CAD {inst.mesh.largest_extent:.3g} units: a scale "
+                f"near {ratio:.3g} is outside [{r.min_scale:g}, {r.max_scale:g}]; is the CAD in other units "
+                "(millimetres: scale it by 0.001)?")
 
-    def _verify_points(self, inst: _Instance, ranked: Sequence[int], diag: dict[str, Any]) -> AlignmentResult:
-        """Fit the ranked views, try each pose's ``verify.turns`` turns about up, and keep the
-        hypothesis with the best point-agreement score (``VerifyConfig``, mode "points"); the best
-        view's own pose stands unless another scores higher by more than ``verify.margin``."""
-        vcfg = self.config.verify
-        timer, X_cam, obs = inst.timer, inst.X_cam, inst.obs
-        surface = inst.pool.surface_cad
-        lo, hi = surface.min(axis=0), surface.max(axis=0)
-        # even subsamples: the scores are fractions, the refinement a mean offset
-        surface = even_subsample(surface, vcfg.max_surface_points)
-        tau = agreement_threshold(X_cam, vcfg.tau_rel, vcfg.tau_min)
-        X_ver = even_subsample(X_cam, vcfg.max_observed_points)
-        step = 4 // vcfg.turns
-        first: AlignmentResult | None = None
-        chosen: AlignmentResult | None = None
-        tried = []
-        for v in ranked:
-            res = self._fit_view(inst, v, dict(diag))
-            first = first or res
-            if res.status != "ok" or res.T_cam_from_cad is None:
-                tried.append({"view": int(v), "status": res.status, "agreement": None})
-                timer.lap("verify")
-                continue
-            for k in range(0, 4, step):
-                T = turned_pose(res.T_cam_from_cad, k, lo, hi, inst.mesh.up)
-                if vcfg.refine_iters > 0:
-                    T = refine_translation(X_ver, surface, T, tau, vcfg.refine_iters)
-                agree = surface_agreement(X_ver, surface, T, tau)
-                score = agree
-                violation = None
-                if vcfg.free_space_weight > 0:
-                    violation = free_space_violation(obs.depth, obs.camera, surface, T, tau)
-                    score -= vcfg.free_space_weight * violation
-                tried.append({"view": int(v), "status": res.status, "turn_deg": 90 * k, "agreement": agree,
-                              "free_space": violation, "score": score})
-                # the better-scored view's pose stands unless another explains clearly more
-                if chosen is None or score > chosen.diagnostics["verify_score"] + vcfg.margin:
-                    chosen = dataclasses.replace(res, T_cam_from_cad=T, diagnostics=dict(res.diagnostics))
-                    chosen.diagnostics.update({"agreement": agree, "verify_score": score, "turn_deg": 90 * k})
-            timer.lap("verify")
-        out = chosen if chosen is not None else first
-        assert out is not None
-        out.diagnostics["verify"] = tried
-        out.diagnostics["verify_tau"] = tau
-        out.timings_ms = timer.total()
-        return out
+    def _get_pool(self, inst: _Instance) -> tuple[RenderPool, float]:
+        """Step 0: the CAD's render pool (built on its first use: offline work, timed apart from
+        the stages) and the milliseconds it took."""
+        pool = self.pools.get(inst.mesh)
+        return pool, inst.timer.exclude()
 
-    def _fit_view(self, inst: _Instance, view: int, diag: dict[str, Any]) -> AlignmentResult:
-        """Steps 5-11 (matching, filter, RANSAC, fit score) against one view of the pool."""
+    def _select_view(self, inst: _Instance) -> list[int]:
+        """Step 5: render selection over the pool's views; records the scores and returns the views
+        to fit: the selected one, then (with verification) the runners-up by score, ties by index,
+        ``verify.n_views`` in all."""
+        n_sel = min(self.config.sampling.n_select, len(inst.desc))
+        pool = inst.pool
+        best, view_scores = select_view(inst.desc[:n_sel], [pool.view(v)[0] for v in range(pool.n_views)])
+        inst.view_scores, inst.selected = np.asarray(view_scores), int(best)
+        if not self.config.verify.active:
+            return [int(best)]
+        # stable order: higher score first, ties by the lower index (the same V* as select_view)
+        ranked = [int(best)] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
+        return ranked[: min(self.config.verify.n_views, pool.n_views)]
+
+    def _verify(self, inst: _Instance, fits: Sequence[_ViewFit]) -> AlignmentResult:
+        """Step 10: ``verification.verify`` over the fits of the ranked views (the selected view's
+        first); the result keeps the correspondence fit the chosen pose came from, with the chosen
+        pose (the selected view's fit when no fit succeeded)."""
         cfg = self.config
-        best, timer, desc, q_all, X_cam = view, inst.timer, inst.desc, inst.q_all, inst.X_cam
-        # 5. matching against (at most n_source_points FPS points of) the chosen view
-        _, src_xyz, src_desc = inst.views[best]
+        outcome = verify(cfg.verify.mode, [FittedView(f.view, f.status, f.T_cam_from_cad) for f in fits],
+                         observation=inst.obs, X_obs_cam=inst.lifted.X_cam, mesh=inst.mesh,
+                         surface_cad=inst.pool.surface_cad, cfg=cfg.verify,
+                         scale_bounds=(cfg.ransac.min_scale, cfg.ransac.max_scale, cfg.ransac.max_aspect))
+        inst.timer.lap("verify")
+        if outcome is None or outcome.view is None:
+            return self._result(inst, fits[0], verification=outcome)
+        source = next(f for f in fits if f.view == outcome.view)
+        return self._result(inst, source, verification=outcome, pose=outcome.T_cam_from_cad)
+
+    # ------------------------------------------------------------------ per view: steps 6-9
+    def _fit_view(self, inst: _Instance, view: int) -> _ViewFit:
+        """Steps 6-9 (matching, filter, RANSAC, fit score) against one view of the pool."""
+        cfg = self.config
+        corr = self._match(inst, view)
+        inst.timer.lap("match")
+        if len(corr) < cfg.matcher.min_matches:
+            return _ViewFit(view, "too_few_matches", len(corr), corr,
+                            message=f"{len(corr)} matches < {cfg.matcher.min_matches}")
+        n_matches = len(corr)
+        corr, info = self._filter(corr)
+        inst.timer.lap("filter")
+        if len(corr) < cfg.ransac.sample_size:
+            return _ViewFit(view, "too_few_matches", n_matches, corr, filtered=True, filter_info=info,
+                            message=f"{len(corr)} correspondences after filtering < {cfg.ransac.sample_size}")
+        rr = self._ransac(corr)
+        inst.timer.lap("ransac")
+        if rr.status != "ok" or rr.T is None:
+            return _ViewFit(view, "ransac_failed", n_matches, corr, filtered=True, filter_info=info, ransac=rr,
+                            message=rr.message or "no valid hypothesis")
+        inliers, score, uncertainty = self._fit_score(corr, rr)
+        inst.timer.lap("ransac")
+        return _ViewFit(view, "ok", n_matches, corr, filtered=True, filter_info=info, ransac=rr, inliers=inliers,
+                        fit_score=score, uncertainty=uncertainty)
+
+    def _match(self, inst: _Instance, view: int) -> Correspondences:
+        """Step 6: mutual k-NN (``matcher``) between the target descriptors and at most
+        ``n_source_points`` of the view's matching points (an FPS of them, seed ``sampling.seed``:
+        the pool's stored order starts elsewhere, so this is not its prefix)."""
+        cfg = self.config
+        _, src_xyz, src_desc = inst.pool.view(view)
         if len(src_xyz) > cfg.n_source_points:
             keep = fps(src_xyz, cfg.n_source_points, seed=cfg.sampling.seed)
             src_xyz, src_desc = src_xyz[keep], src_desc[keep]
-        corr = match(desc, src_desc, q_all, src_xyz, cfg.matcher)
-        diag["n_matches"] = len(corr)
-        timer.lap("match")
-        if len(corr) < cfg.matcher.min_matches:
-            return self._fail("too_few_matches", f"{len(corr)} matches < {cfg.matcher.min_matches}",
-                              timer, diag, view=best, n_correspondences=len(corr))
+        return match(inst.desc, src_desc, inst.targets, src_xyz, cfg.matcher)
 
-        # 6-9. scale mode, consensus graph, bounded maximum clique, gate
-        corr, info = filter_correspondences(corr, cfg.filter)
-        if cfg.filter.enabled:
-            diag.update({"scale_mode": None if info.scale is None else float(info.scale),
-                         "clique_size": int(info.clique_size), "clique_exact": bool(info.exact),
-                         "clique_expansions": int(info.expansions)})
-        diag["n_filtered"] = len(corr)
-        timer.lap("filter")
-        if len(corr) < cfg.ransac.sample_size:
-            return self._fail("too_few_matches", f"{len(corr)} correspondences after filtering < "
-                              f"{cfg.ransac.sample_size}", timer, diag, view=best, n_correspondences=len(corr))
+    def _filter(self, corr: Correspondences) -> tuple[Correspondences, FilterInfo]:
+        """Step 7: scale mode, consensus graph, bounded maximum clique, gate (``filter``)."""
+        return filter_correspondences(corr, self.config.filter)
 
-        # 10. robust 9D fit with refit
-        # weights = similarities (docs/method.md step 6); a mutual k-NN pair can have a negative cosine, which
-        # carries no weight but must not be an error: floor them at a tiny positive weight
-        rr = ransac_9d(corr.q_cam, corr.p_cad, np.maximum(corr.weights, MIN_MATCH_WEIGHT), cfg.ransac)
-        diag.update({"ransac_iterations": int(rr.n_iterations), "inlier_threshold": float(rr.threshold)})
-        timer.lap("ransac")
-        if rr.status != "ok" or rr.T is None:
-            return self._fail("ransac_failed", rr.message or "no valid hypothesis", timer, diag, view=best,
-                              n_correspondences=len(corr))
+    def _ransac(self, corr: Correspondences) -> RansacResult:
+        """Step 8: robust 9D fit with refit (``ransac``). The weights are the similarities (step 6);
+        a mutual k-NN pair can have a negative cosine, which carries no weight but must not be an
+        error: they are floored at ``MIN_MATCH_WEIGHT``."""
+        return ransac_9d(corr.q_cam, corr.p_cad, np.maximum(corr.weights, MIN_MATCH_WEIGHT), self.config.ransac)
 
-        # 11. fit score over the inliers
+    def _fit_score(self, corr: Correspondences, rr: RansacResult
+                   ) -> tuple[np.ndarray, float, PoseUncertainty | None]:
+        """Step 9: the inliers (len(corr),) bool, the fit score and the pose uncertainty over them."""
         inl = np.asarray(rr.inliers, dtype=bool)
         score = fit_score(corr.p_cad[inl], corr.q_cam[inl], rr.T)
-        uncertainty = pose_covariance(corr.p_cad[inl], corr.q_cam[inl], rr.T)
-        diag["correspondences"] = corr
-        diag["inliers"] = inl
-        diag["X_cam"] = X_cam
-        timer.lap("ransac")
-        return AlignmentResult("ok", rr.T, fit_score=float(score), view=int(best), n_correspondences=len(corr),
-                               n_inliers=int(inl.sum()), timings_ms=timer.total(),
-                               config_hash=self.config_hash, diagnostics=diag, uncertainty=uncertainty)
+        return inl, float(score), pose_covariance(corr.p_cad[inl], corr.q_cam[inl], rr.T)
+
+    # ------------------------------------------------------------------ the result
+    def _diagnostics(self, inst: _Instance, fit: _ViewFit | None) -> dict[str, Any]:
+        """``AlignmentResult.diagnostics``: the facts of every step that ran (docs/formats.md)."""
+        cfg = self.config
+        d: dict[str, Any] = {"matcher": cfg.matcher.method, "filter": cfg.filter.enabled}
+        if inst.lifted is not None:
+            d.update(n_mask_pixels=int(inst.lifted.n_mask_pixels), n_points=len(inst.lifted.X_cam))
+        if inst.scale_ratio is not None:
+            d["scale_ratio"] = inst.scale_ratio
+        if inst.pool_ms is not None:
+            d["pool_ms"] = inst.pool_ms
+        if inst.view_scores is not None:
+            d["view_scores"] = [float(x) for x in inst.view_scores]
+        if fit is None:
+            return d
+        d["n_matches"] = fit.n_matches
+        if fit.filtered:
+            info = fit.filter_info
+            if cfg.filter.enabled and info is not None:
+                d.update(scale_mode=None if info.scale is None else float(info.scale),
+                         clique_size=int(info.clique_size), clique_exact=bool(info.exact),
+                         clique_expansions=int(info.expansions))
+            d["n_filtered"] = len(fit.corr)
+        if fit.ransac is not None:
+            d.update(ransac_iterations=int(fit.ransac.n_iterations), inlier_threshold=float(fit.ransac.threshold))
+        return d
+
+    def _result(self, inst: _Instance, fit: _ViewFit | None = None, *, status: str | None = None, message: str = "",
+                verification: VerificationOutcome | None = None, pose: Transform9D | None = None) -> AlignmentResult:
+        """The ``AlignmentResult`` of the instance: a failure before step 6 (``status``, ``message``),
+        or the fit's (its pose, or ``pose`` chosen by ``verification``); stage times up to now."""
+        common = {"timings_ms": inst.timer.total(), "config_hash": self.config_hash,
+                  "diagnostics": self._diagnostics(inst, fit), "verification": verification}
+        if fit is None:
+            assert status is not None
+            return AlignmentResult(status, message=message, **common)
+        if fit.status != "ok":
+            return AlignmentResult(fit.status, view=int(fit.view), n_correspondences=len(fit.corr), message=fit.message,
+                                   **common)
+        assert fit.inliers is not None and fit.T_cam_from_cad is not None
+        return AlignmentResult("ok", fit.T_cam_from_cad if pose is None else pose, fit_score=fit.fit_score, view=int(fit.view),
+                               n_correspondences=len(fit.corr), n_inliers=int(fit.inliers.sum()),
+                               uncertainty=fit.uncertainty,
+                               artifacts=AlignmentArtifacts(inst.lifted.X_cam, fit.corr, fit.inliers), **common)

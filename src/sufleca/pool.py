@@ -12,6 +12,9 @@ carry a ``PoolKey``: the feature model's weights hash and input size, a hash of 
 (views, point counts, background seed), the mesh hash and the format version. ``load_pool`` refuses
 a file whose key differs from the expected one (``StaleCacheError`` naming what differs) and a
 corrupt or truncated one (``InputError``); ``PoolCache`` builds missing pools on first use.
+
+``build_pools(meshes, out, ...)`` builds the pools of many CAD files into one folder with its
+``index.json`` (the work of ``sufleca pool build``), one task per CAD through ``sufleca.parallel``.
 """
 
 from __future__ import annotations
@@ -22,8 +25,11 @@ import functools
 import hashlib
 import json
 import os
+import sys
+import time
 import warnings
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +39,7 @@ import torch
 from .config import PoolConfig
 from .errors import InputError, StaleCacheError
 from .geometry.sampling import fps
-from .io import atomic_write
+from .io import atomic_write, write_text_atomic
 from .models.base import DenseFeaturizer, crop_padded, sample_feature_map, square_crop_box
 from .render.mesh import Mesh, mesh_hash
 from .render.renderer import Renderer
@@ -336,7 +342,7 @@ class PoolCache:
     pools are kept in memory (least recently used out first).
     """
 
-    def __init__(self, root: str | os.PathLike, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None,
+    def __init__(self, root: str | os.PathLike, featurizer: DenseFeaturizer, cfg: PoolConfig | None = None, *,
                  renderer: Renderer | None = None, max_in_memory: int = 32) -> None:
         self.root = Path(root)
         # what killed builds left (an hour old at least: the folder may be shared by other machines)
@@ -378,3 +384,128 @@ class PoolCache:
         while len(self._memory) > self.max_in_memory:
             self._memory.popitem(last=False)
         return pool
+
+
+# -- building many pools into a folder (``sufleca pool build``) ---------------------------------
+
+POOL_INDEX_VERSION = 1
+POOL_INDEX_FILE = "index.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolBuildSpec:
+    """What each worker of a pool build loads once (the feature model, on a device) and where it
+    writes (the pools' folder, the meshes' up axis)."""
+
+    model: str | None
+    device: str
+    up_axis: str
+    out: str
+
+
+@dataclasses.dataclass
+class PoolBuilder:
+    """One worker's state (``parallel.run_tasks``): the featuriser, a renderer, the spec."""
+
+    spec: PoolBuildSpec
+    featurizer: DenseFeaturizer
+    renderer: Renderer | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolBuildResult:
+    """What ``build_pools`` did: per mesh path its index entry (``entries``) or its one-line error
+    (``errors``), both in the order of the meshes given, and the index file written."""
+
+    entries: dict[str, dict[str, Any]]
+    errors: dict[str, str]
+    index_path: Path
+    out: Path
+
+
+def open_pool_builder(spec: PoolBuildSpec) -> PoolBuilder:
+    """Load the featuriser once per worker (one thread each in a worker among several)."""
+    from .models.registry import load_featurizer
+    from .parallel import in_worker, one_thread_per_worker
+
+    if in_worker():
+        one_thread_per_worker()
+    return PoolBuilder(spec, load_featurizer(spec.model, device=spec.device))
+
+
+def build_pool_file(builder: PoolBuilder, mesh_path: str) -> dict[str, Any]:
+    """Load, build and save one CAD's pool with the worker's featuriser; returns its index entry."""
+    from .render.mesh import load_mesh
+
+    cfg = PoolConfig()
+    if builder.renderer is None:
+        builder.renderer = Renderer(cfg.views.size, cfg.views.size)
+    t0 = time.perf_counter()
+    up_axis = builder.spec.up_axis
+    mesh = load_mesh(mesh_path, up_axis=up_axis)
+    pool = build_pool(mesh, builder.featurizer, cfg, builder.renderer)
+    path = save_pool(pool, Path(builder.spec.out) / f"{pool.key.file_stem()}.npz")
+    return {"pool": path.name, "key": pool.key.to_dict(), "name": mesh.name, "up_axis": up_axis,
+            "n_faces": int(mesh.faces.shape[0]), "n_views": pool.n_views,
+            "n_select": pool.n_select.tolist(), "n_match": pool.n_match.tolist(),
+            "build_s": round(time.perf_counter() - t0, 3)}
+
+
+def write_pool_index(out: str | os.PathLike, entries: dict[str, dict[str, Any]]) -> Path:
+    """Add ``entries`` (mesh path -> entry) to ``out/index.json`` (created when missing; an
+    existing one that is not JSON is refused); returns its path."""
+    path = Path(out) / POOL_INDEX_FILE
+    index: dict[str, Any] = {"version": POOL_INDEX_VERSION, "pools": {}}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+            if isinstance(old, dict) and isinstance(old.get("pools"), dict):
+                index["pools"].update(old["pools"])
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise InputError(f"index {str(path)!r}: exists but is not valid JSON; move it away") from None
+    index["pools"].update(entries)
+    return write_text_atomic(path, json.dumps(index, indent=2, sort_keys=True))
+
+
+def build_pools(meshes: Sequence[str | os.PathLike], out: str | os.PathLike, *, model: str | None = None,
+                device: str = "cpu", up_axis: str = "+y", workers: int = 1, ray: str | None = None,
+                progress: bool = True) -> PoolBuildResult:
+    """Build one render pool per CAD file of ``meshes`` into the folder ``out`` and record them in
+    ``out/index.json`` (mesh path -> pool file, key, views and timings; updated, not replaced).
+
+    Pools are named as ``PoolCache`` names them (``<mesh_hash>-<key>.npz``), so ``out`` can serve
+    as an ``Aligner``'s pool cache. ``workers`` spawned processes or, with ``ray``, Ray actors each
+    load the featuriser once (``sufleca.parallel``); the files do not depend on which ran them. A
+    mesh that cannot be read is reported in ``errors`` (the others are built).
+    """
+    from tqdm import tqdm
+
+    from .io import check_writable_dir
+    from .models.registry import load_featurizer
+    from .parallel import run_tasks
+    from .render.mesh import UP_AXES
+
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    if up_axis not in UP_AXES:
+        raise InputError(f"--up-axis {up_axis!r} not in {sorted(UP_AXES)}")
+    paths = [str(Path(m).resolve()) for m in meshes]
+    for m in paths:
+        if not Path(m).is_file():
+            raise InputError(f"mesh file {m!r}: not found")
+    folder = check_writable_dir(out, "--out")
+    load_featurizer(model, device=device)  # fail fast, here, on a bad model or device
+    spec = PoolBuildSpec(model, device, up_axis, str(folder))
+    entries: dict[str, dict[str, Any]] = {}
+    errors: dict[str, str] = {}
+    with tqdm(total=len(paths), desc="pool build", unit="cad", file=sys.stderr, disable=not progress) as bar:
+        for m, entry, err in run_tasks(build_pool_file, paths, init=open_pool_builder, init_args=(spec,),
+                                       workers=workers, ray=ray):
+            if err is None:
+                entries[m] = entry
+            else:
+                errors[m] = err
+            bar.update(1)
+    entries = {m: entries[m] for m in paths if m in entries}
+    errors = {m: errors[m] for m in paths if m in errors}
+    return PoolBuildResult(entries, errors, write_pool_index(folder, entries), folder)

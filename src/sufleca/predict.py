@@ -22,7 +22,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from .config import DEFAULT_VERIFY_TOP
 from .errors import InputError
@@ -33,32 +33,79 @@ ROW_FORMAT = 2
 COLUMNS = ("id_scan", "frame", "instance", "objectCategory", "alignedModelId", "tx", "ty", "tz", "qw", "qx", "qy",
            "qz", "sx", "sy", "sz", "object_score", "fit_score", "status")
 
-_worker: dict[str, Any] = {}
-
-
 def part_name(scene: str, frame: str) -> str:
     return f"{scene}__{frame}.csv"
 
 
-def _init_worker(model: str | None, device: str, pool_cache: str, config: dict[str, Any] | None,
-                 retrieve: tuple[str, int, bool] | None = None, one_thread: bool = True) -> None:
-    """Load the model and make the worker's ``Aligner`` (once per process); with ``retrieve`` =
-    (index folder, K, only where the CAD is missing) also open the retrieval index."""
+@dataclasses.dataclass(frozen=True)
+class RetrieveSpec:
+    """``--retrieve``: the index folder, K (``--verify-top``), whether only detections whose CAD file
+    is missing retrieve."""
+
+    index: str
+    k: int
+    only_missing: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class DataSpec:
+    """Where a worker reads the dataset from (``ScanNet25k``'s arguments)."""
+
+    root: str
+    depth: str
+    cad_root: str | None
+    val_scenes: bool
+
+    def open(self) -> Any:
+        from .data.scannet25k import ScanNet25k
+
+        return ScanNet25k(self.root, self.depth, self.cad_root, self.val_scenes)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerSpec:
+    """What each worker of a run loads once: the model, the device, the pool cache folder, the
+    aligner config, the retrieval index (or None), the dataset and the parts folder it writes to."""
+
+    model: str | None
+    device: str
+    pool_cache: str
+    config: dict[str, Any] | None
+    retrieve: RetrieveSpec | None
+    data: DataSpec
+    parts: str
+
+
+@dataclasses.dataclass
+class FrameWorker:
+    """One worker's state (``parallel.run_tasks``): its ``Aligner``, retrieval (or None), dataset
+    and parts folder."""
+
+    aligner: Any
+    retrieval: Retrieval | None
+    data: Any
+    parts: Path
+
+
+def open_worker(spec: WorkerSpec, data: Any = None) -> FrameWorker:
+    """Load the model and make the worker's ``Aligner`` (once per worker); with ``spec.retrieve``
+    also open the retrieval index. ``data``: the dataset already read (in this process; else it is
+    read here)."""
     from .config import AlignerConfig
+    from .parallel import in_worker, one_thread_per_worker
     from .pipeline import Aligner
 
-    if one_thread:  # a worker among several
-        from .parallel import one_thread_per_worker
-
+    if in_worker():  # a worker among several
         one_thread_per_worker()
-    cfg = AlignerConfig.from_dict(config or {})
-    _worker["aligner"] = Aligner(cfg, model=model, pool_cache=pool_cache, device=device)
-    _worker["retrieval"] = None
-    if retrieve is not None:
-        from .retrieval.head import open_index
+    cfg = AlignerConfig.from_dict(spec.config or {})
+    aligner = Aligner(cfg, model=spec.model, pool_cache=spec.pool_cache, device=spec.device)
+    retrieval = None
+    if spec.retrieve is not None:
+        from .retrieval.open import open_index
 
-        index, feat = open_index(retrieve[0], _worker["aligner"].model)
-        _worker["retrieval"] = Retrieval(index, feat, int(retrieve[1]), bool(retrieve[2]))
+        index, feat = open_index(spec.retrieve.index, aligner.model)
+        retrieval = Retrieval(index, feat, int(spec.retrieve.k), bool(spec.retrieve.only_missing))
+    return FrameWorker(aligner, retrieval, data if data is not None else spec.data.open(), Path(spec.parts))
 
 
 @dataclasses.dataclass
@@ -104,7 +151,7 @@ def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
                 + [repr(d.object_score), "", skip.status] for d in ref.detections]
     rows = []
     masks, cads, dets, fixed = [], [], [], {}
-    retrieved: dict[int, tuple[str, str, Any]] = {}
+    retrieved: dict[int, RetrievedCad] = {}
     for det in ref.detections:
         mask = frame.labels == det.index
         path = data.cad_path(det)
@@ -121,7 +168,8 @@ def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
             cads.append(path)  # the Aligner loads each CAD file once and keeps it
             dets.append(det)
     results = dict(zip([d.index for d in dets], aligner.align_many(
-        frame.image, frame.depth, frame.camera, masks, cads, [d.object_score for d in dets]))) if dets else {}
+        frame.image, frame.depth, frame.camera, masks=masks, cads=cads,
+        detection_scores=[d.object_score for d in dets]))) if dets else {}
     for det in ref.detections:
         catid, model_id, res = det.catid, det.model_id, results.get(det.index)
         if det.index in retrieved:
@@ -140,7 +188,16 @@ def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
     return rows
 
 
-def _retrieve(retrieval: Retrieval, aligner: Any, frame: Any, mask: Any, det: Any) -> tuple[str, str, Any]:
+class RetrievedCad(NamedTuple):
+    """A detection's retrieved CAD: its ShapeNet catid and model id, and the alignment result
+    (an ``AlignmentResult``) or, when there is none, a status string."""
+
+    catid: str
+    model_id: str
+    result: Any
+
+
+def _retrieve(retrieval: Retrieval, aligner: Any, frame: Any, mask: Any, det: Any) -> RetrievedCad:
     """(catid, model id, result) of the verified choice among the K best CADs of the detection's
     class, or (its catid, its model id, a status) when there is none: ``no_cad_of_class`` (the
     library has no CAD of it), ``retrieval_failed`` (a library mesh cannot be read)."""
@@ -148,33 +205,25 @@ def _retrieve(retrieval: Retrieval, aligner: Any, frame: Any, mask: Any, det: An
     from .types import Observation
 
     if det.catid not in retrieval.index.categories:  # no CAD of this class in the library
-        return det.catid, det.model_id, "no_cad_of_class"
+        return RetrievedCad(det.catid, det.model_id, "no_cad_of_class")
     obs = Observation(frame.image, frame.depth, mask, frame.camera, det.object_score)
     try:
-        cands, chosen = align_retrieved(aligner, obs, retrieval.index, retrieval.featurizer, retrieval.k,
+        cands, chosen = align_retrieved(aligner, obs, retrieval.index, featurizer=retrieval.featurizer, k=retrieval.k,
                                         category=det.catid, unit_check=False, mesh_cache=retrieval.meshes)
     except InputError:  # e.g. an index CAD whose mesh file is gone: a status, the run goes on
-        return det.catid, det.model_id, "retrieval_failed"
+        return RetrievedCad(det.catid, det.model_id, "retrieval_failed")
     pick = cands[chosen if chosen is not None else 0]
     catid, model_id = cad_ids(pick.hit.cad_id, pick.hit.category)
-    return catid, model_id, pick.result
+    return RetrievedCad(catid, model_id, pick.result)
 
 
-def _run_frame(root: str, depth: str, cad_root: str | None, val_scenes: bool, index: int, parts: str) -> str:
-    from .data.scannet25k import ScanNet25k
-
-    data = _worker.get("data")
-    if data is None or _worker.get("data_key") != (root, depth, cad_root, val_scenes):
-        data = _worker["data"] = ScanNet25k(root, depth, cad_root, val_scenes)
-        _worker["data_key"] = (root, depth, cad_root, val_scenes)
-    ref = data.frames[index]
-    rows = frame_rows(data, ref, _worker["aligner"], _worker.get("retrieval"))
-    write_part(Path(parts) / part_name(ref.scene, ref.frame), rows, len(ref.detections))
+def run_frame(worker: FrameWorker, index: int) -> str:
+    """Align frame ``index`` of the worker's dataset and write its part; returns the part's name
+    (the ``parallel.run_tasks`` task of a run)."""
+    ref = worker.data.frames[index]
+    rows = frame_rows(worker.data, ref, worker.aligner, worker.retrieval)
+    write_part(worker.parts / part_name(ref.scene, ref.frame), rows, len(ref.detections))
     return part_name(ref.scene, ref.frame)
-
-
-def _frame_task(item: tuple[str, str, str | None, bool, int, str]) -> str:
-    return _run_frame(*item)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -216,7 +265,7 @@ def run_settings(data: Any, *, model: str | None, config: dict[str, Any] | None,
             "retrieve": index}
 
 
-def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers: int = 1,
+def predict(root: str | Path, out: str | Path, *, depth: str = "finetuned", workers: int = 1,
             scenes: Sequence[str] | None = None, limit: int | None = None, model: str | None = None,
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
             cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
@@ -234,20 +283,13 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     Returns counts: frames done before, done now, parts redone because they did not verify, rows
     written. See the module docstring for resume, verification, the lock and atomicity.
     """
-    from tqdm import tqdm
-
-    from .data.scannet25k import ScanNet25k
-
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
     if verify_top < 1:
         raise InputError(f"--verify-top: must be >= 1, got {verify_top}")
-    data = ScanNet25k(root, depth, cad_root, val_scenes)
-    refs = [(i, r) for i, r in enumerate(data.frames) if not scenes or r.scene in scenes]
-    if scenes:
-        unknown = sorted(set(scenes) - {r.scene for _, r in refs})
-        if unknown:
-            raise InputError(f"--scenes: {', '.join(unknown)} not in {root}")
+    data_spec = DataSpec(str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
+    data = data_spec.open()
+    refs = _selected_frames(data, scenes, root)
     out = Path(out)
     if out.exists() and out.is_dir():
         raise InputError(f"--out: {out} is a folder; give the CSV file to write")
@@ -256,18 +298,31 @@ def predict(root: str | Path, out: str | Path, depth: str = "finetuned", workers
     with RunFolder(out.with_name(out.name + ".parts"), settings, restart=restart, what=f"--out {out}") as run:
         if restart:
             out.unlink(missing_ok=True)
-        args = (str(root), depth, None if cad_root is None else str(cad_root), bool(val_scenes))
-        return _predict_in(run, data, refs, out, args, workers=workers, limit=limit, model=model, device=device,
-                           pool_cache=pool_cache, config=config, progress=progress, ray=ray,
-                           retrieve=retrieve, verify_top=verify_top, retrieve_only_missing=retrieve_only_missing,
-                           tqdm=tqdm)
+        cache = pool_cache if pool_cache is not None else out.with_name(out.name + ".pools")
+        rspec = None if retrieve is None else RetrieveSpec(str(retrieve), int(verify_top), bool(retrieve_only_missing))
+        spec = WorkerSpec(model, device, str(cache), config, rspec, data_spec, str(run.path))
+        todo, n_before, n_redo = _frames_to_do(run, refs)
+        if limit is not None:
+            todo = todo[: max(0, int(limit))]
+        _run_frames(spec, data, todo, workers=workers, ray=ray, n_total=len(refs), n_before=n_before,
+                    progress=progress)
+        n_rows = _merge_parts(run, refs, out)
+    return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "redone": n_redo,
+            "finished": n_rows is not None, "rows": n_rows or 0, "csv": str(out) if n_rows is not None else None}
 
 
-def _predict_in(run: RunFolder, data: Any, refs: list, out: Path, args: tuple, *, workers: int, limit: int | None,
-                model: str | None, device: str, pool_cache: str | Path | None, config: dict[str, Any] | None,
-                progress: bool, ray: str | None, retrieve: str | Path | None, verify_top: int,
-                retrieve_only_missing: bool, tqdm: Any) -> dict[str, Any]:
-    parts = run.path
+def _selected_frames(data: Any, scenes: Sequence[str] | None, root: str | Path) -> list[tuple[int, Any]]:
+    """(index, FrameRef) of the frames of ``scenes`` (all without), refusing unknown scenes."""
+    refs = [(i, r) for i, r in enumerate(data.frames) if not scenes or r.scene in scenes]
+    if scenes:
+        unknown = sorted(set(scenes) - {r.scene for _, r in refs})
+        if unknown:
+            raise InputError(f"--scenes: {', '.join(unknown)} not in {root}")
+    return refs
+
+
+def _frames_to_do(run: RunFolder, refs: list[tuple[int, Any]]) -> tuple[list[int], int, int]:
+    """(frame indices whose part is missing or does not verify, frames done before, parts redone)."""
     present = run.part_names()
     todo, n_redo = [], 0
     for i, r in refs:
@@ -280,42 +335,40 @@ def _predict_in(run: RunFolder, data: Any, refs: list, out: Path, args: tuple, *
             print(f"predict: redoing {name}: {why}", file=sys.stderr)
             todo.append(i)
             n_redo += 1
-    n_before = len(refs) - len(todo)
-    if limit is not None:
-        todo = todo[: max(0, int(limit))]
-    cache = str(pool_cache if pool_cache is not None else out.with_name(out.name + ".pools"))
-    spec = None if retrieve is None else (str(retrieve), int(verify_top), bool(retrieve_only_missing))
-    bar = tqdm(total=len(refs), initial=n_before, desc="predict", unit="frame", disable=not progress)
-    try:
-        if workers == 1 and ray is None:
-            _init_worker(model, device, cache, config, spec, one_thread=False)
-            _worker["data"], _worker["data_key"] = data, args
-            for i in todo:
-                _run_frame(*args, i, str(parts))
-                bar.update(1)
-        elif todo:
-            from .parallel import run_tasks
+    return todo, len(refs) - len(todo), n_redo
 
-            for _, _, err in run_tasks(_frame_task, [(*args, i, str(parts)) for i in todo], _init_worker,
-                                       (model, device, cache, config, spec), workers, ray):
-                if err is not None:
-                    raise InputError(err)
-                bar.update(1)
+
+def _run_frames(spec: WorkerSpec, data: Any, todo: list[int], *, workers: int, ray: str | None, n_total: int,
+                n_before: int, progress: bool) -> None:
+    """Run ``run_frame`` on every frame of ``todo`` (``parallel.run_tasks``); the first error stops
+    the run (``InputError``)."""
+    from tqdm import tqdm
+
+    from .parallel import run_tasks
+
+    here = workers == 1 and ray is None
+    bar = tqdm(total=n_total, initial=n_before, desc="predict", unit="frame", disable=not progress)
+    try:
+        for _, _, err in run_tasks(run_frame, todo, init=open_worker, init_args=(spec, data if here else None),
+                                   workers=workers, ray=ray):
+            if err is not None:
+                raise InputError(err)
+            bar.update(1)
     finally:
         bar.close()
-    merged: list[list[str]] | None = []
+
+
+def _merge_parts(run: RunFolder, refs: list[tuple[int, Any]], out: Path) -> int | None:
+    """Merge every frame's part, sorted by (scene, frame, instance), into ``out``; returns the rows
+    written, or None when a part is still missing (nothing written)."""
+    merged: list[list[str]] = []
     for _, r in refs:
         rows, why = run.read_part(part_name(r.scene, r.frame), len(r.detections), len(COLUMNS))
         if rows is None:
             if why != "missing":
                 raise InputError(f"--out {out}: part {part_name(r.scene, r.frame)} changed during the run ({why})")
-            merged = None
-            break
+            return None
         merged += rows
-    n_rows = 0
-    if merged is not None:
-        merged.sort(key=lambda row: (row[0], row[1], int(row[2])))
-        write_csv_atomic(out, merged, header=COLUMNS)
-        n_rows = len(merged)
-    return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "redone": n_redo,
-            "finished": merged is not None, "rows": n_rows, "csv": str(out) if merged is not None else None}
+    merged.sort(key=lambda row: (row[0], row[1], int(row[2])))
+    write_csv_atomic(out, merged, header=COLUMNS)
+    return len(merged)

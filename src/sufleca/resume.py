@@ -37,17 +37,12 @@ from typing import Any
 from typing_extensions import Self
 
 from .errors import InputError
-from .io import atomic_write
+from .io import write_text_atomic
 
 SETTINGS_FILE = "run.json"
 LOCK_FILE = ".lock"
 PART_SUFFIX = ".csv"
 _END = "#sufleca-part"
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    with atomic_write(path, "w", fsync=True) as fh:
-        fh.write(text)
 
 
 def csv_text(rows: Sequence[Sequence[str]], header: Sequence[str] | None = None) -> str:
@@ -62,7 +57,7 @@ def csv_text(rows: Sequence[Sequence[str]], header: Sequence[str] | None = None)
 
 def write_csv_atomic(path: str | os.PathLike, rows: Sequence[Sequence[str]], header: Sequence[str] | None = None) -> None:
     """Write ``rows`` (with ``header``) to the CSV ``path`` through a temporary file renamed into place."""
-    _write_text_atomic(Path(path), csv_text(rows, header))
+    write_text_atomic(path, csv_text(rows, header), fsync=True)
 
 
 def part_text(rows: Sequence[Sequence[str]], n_items: int) -> str:
@@ -75,7 +70,7 @@ def part_text(rows: Sequence[Sequence[str]], n_items: int) -> str:
 def write_part(path: str | os.PathLike, rows: Sequence[Sequence[str]], n_items: int) -> None:
     """Write the part file ``path`` (rows made for ``n_items`` items) atomically; any process may
     call it (a worker writes its own parts)."""
-    _write_text_atomic(Path(path), part_text(rows, n_items))
+    write_text_atomic(path, part_text(rows, n_items), fsync=True)
 
 
 def parse_part(data: bytes, n_items: int | None, n_columns: int) -> tuple[list[list[str]] | None, str]:
@@ -248,7 +243,7 @@ class RunFolder:
         if self.part_names():
             raise InputError(f"{self.what}: {self.path} holds parts but no {SETTINGS_FILE} (an older sufleca or "
                              f"another program made them); rerun with --restart to start over")
-        _write_text_atomic(spath, json.dumps(self.settings, indent=2, sort_keys=True) + "\n")
+        write_text_atomic(spath, json.dumps(self.settings, indent=2, sort_keys=True) + "\n", fsync=True)
 
     def read_part(self, name: str, n_items: int, n_columns: int) -> tuple[list[list[str]] | None, str]:
         """``(rows, "")`` for a part that verifies, else ``(None, why)`` (``"missing"`` when absent)."""

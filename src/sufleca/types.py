@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -262,20 +262,89 @@ STATUSES = ("ok", "insufficient_observation", "scale_out_of_range", "too_few_mat
 TIMING_KEYS = ("featurize", "render_select", "match", "filter", "ransac", "verify", "total")
 
 
+class VerificationOutcome(Protocol):
+    """What a verification mode chose (``verification.verify``, docs/method.md step 10): the
+    render-and-compare ``verification.RenderOutcome`` or the point-agreement
+    ``verification.PointsOutcome``. Later stages read it by these attributes; the two methods give
+    what it adds to ``result.json`` (``AlignmentResult.to_dict``)."""
+
+    @property
+    def mode(self) -> str:
+        """``VerifyConfig.mode`` of the stage that made it: "render" or "points"."""
+        ...
+
+    @property
+    def view(self) -> int | None:
+        """The pool view whose correspondence fit the chosen pose came from (None: no fit succeeded)."""
+        ...
+
+    @property
+    def T_cam_from_cad(self) -> Transform9D | None:
+        """The chosen pose (turned and/or refined), None when no fit succeeded."""
+        ...
+
+    @property
+    def confident(self) -> bool | None:
+        """Whether the chosen pose explains the observation; None when the mode does not say."""
+        ...
+
+    @property
+    def choice_score(self) -> float | None:
+        """The score that ranks candidate CADs (``pipeline.candidate_score``), None when undefined."""
+        ...
+
+    def json_block(self) -> dict[str, Any] | None:
+        """``result.json``'s top-level ``verification`` object (None when the mode writes none)."""
+        ...
+
+    def json_diagnostics(self) -> dict[str, Any]:
+        """The entries the mode adds to ``result.json``'s ``diagnostics`` (JSON-ready)."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignmentArtifacts:
+    """The arrays of an alignment, kept in memory for pictures and analysis (never in ``result.json``).
+
+    X_cam: (M,3) every lifted, cleaned point of the instance, camera frame, metres;
+    correspondences: the filtered matches that entered RANSAC (``q_cam`` camera frame, ``p_cad``
+    CAD frame) of the fit the pose came from; inliers: (len(correspondences),) bool, its inliers.
+    """
+
+    X_cam: np.ndarray
+    correspondences: Correspondences
+    inliers: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class ResizeNote:
+    """A frame beyond ``AlignerConfig.max_pixels`` was aligned at ``to`` (W', H') instead of
+    ``size`` (W, H); pixel counts in the diagnostics are at ``to``."""
+
+    size: tuple[int, int]
+    to: tuple[int, int]
+    max_pixels: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"from": [W, H], "to": [W', H'], "max_pixels": N}`` (``diagnostics.resized``)."""
+        return {"from": list(self.size), "to": list(self.to), "max_pixels": int(self.max_pixels)}
+
+
 @dataclasses.dataclass
 class AlignmentResult:
     """The result of aligning one instance (docs/formats.md); ``to_dict`` is ``result.json``'s schema.
 
     ``R``, ``t``, ``s`` are ``None`` unless status is "ok". ``fit_score`` is log det of the
     Fisher information of the fit (docs/method.md step 9), ``None`` when undefined. ``diagnostics`` holds
-    per-stage facts (matcher, filter, view scores, clique size, RANSAC iterations, ...); its
-    JSON-serialisable entries go to ``result.json`` (NaN/inf as null), arrays (correspondences,
-    inliers, lifted points) stay in memory for visualisation. ``uncertainty`` is the
+    per-stage facts (matcher, filter, view scores, clique size, RANSAC iterations, ...), JSON-ready
+    (entries of other types are left out of ``result.json``). ``uncertainty`` is the
     ``PoseUncertainty`` (9x9 covariance and per-parameter standard deviations) of the
     correspondence fit the pose came from, ``None`` when the fit failed or is degenerate.
-    ``confident`` and the ``verification`` block (render-and-compare: scores of the chosen pose,
-    the chosen view and turn, refinement steps, renders, every hypothesis) come from the
-    diagnostics of the verification stage.
+    ``verification`` is the typed outcome of verification (step 10; None without it, or when no
+    fit succeeded in render mode): ``confident``, ``result.json``'s ``verification`` block and its
+    entries in ``diagnostics`` come from it. ``artifacts`` holds the arrays of an ``ok`` result
+    (lifted points, correspondences, inliers; None otherwise). ``resized`` says the frame was
+    aligned at a reduced resolution (None when it was not).
     """
 
     status: str
@@ -289,6 +358,9 @@ class AlignmentResult:
     message: str = ""
     diagnostics: dict[str, Any] = dataclasses.field(default_factory=dict)
     uncertainty: Any = None  # geometry.fit_score.PoseUncertainty of the correspondence fit, or None
+    verification: VerificationOutcome | None = None
+    artifacts: AlignmentArtifacts | None = dataclasses.field(default=None, repr=False, compare=False)
+    resized: ResizeNote | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -304,11 +376,17 @@ class AlignmentResult:
         documented thresholds); False for a failed alignment; None when it was not verified that way."""
         if not self.ok:
             return False
-        flag = self.diagnostics.get("confident")
-        return None if flag is None else bool(flag)
+        return None if self.verification is None else self.verification.confident
 
     def to_dict(self) -> dict[str, Any]:
         T = self.T_cam_from_cad
+        ver = self.verification
+        diagnostics = {k: v for k, v in self.diagnostics.items()
+                       if v is None or isinstance(v, (bool, int, float, str, list, dict, np.generic))}
+        if ver is not None:
+            diagnostics.update(ver.json_diagnostics())
+        if self.resized is not None:
+            diagnostics["resized"] = self.resized.to_dict()
         return {
             "status": self.status,
             "R": T.R.tolist() if T is not None else None,
@@ -325,10 +403,8 @@ class AlignmentResult:
             "message": self.message,
             "uncertainty": None if self.uncertainty is None else json_safe(self.uncertainty.to_dict()),
             "confident": self.confident,
-            "verification": json_safe(self.diagnostics.get("verification")),
-            "diagnostics": {k: json_safe(v) for k, v in self.diagnostics.items()
-                            if k not in ("verification", "confident")
-                            and (v is None or isinstance(v, (bool, int, float, str, list, dict, np.generic)))},
+            "verification": None if ver is None else json_safe(ver.json_block()),
+            "diagnostics": {k: json_safe(v) for k, v in diagnostics.items()},
         }
 
     def to_json(self, **kw: Any) -> str:

@@ -38,7 +38,7 @@ def label_anchor(silhouette: np.ndarray) -> tuple[int, int] | None:
     return int(u), int(v)
 
 
-def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]],
+def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]], *,
             labels: Sequence[str] | None = None, alpha: float = 0.45, renderer=None) -> np.ndarray:
     """The photo (H,W,3) uint8 with each (mesh, T_cam_from_cad) drawn as a translucent fill and outline.
 

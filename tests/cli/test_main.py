@@ -4,10 +4,14 @@ from sufleca.cli import COMMAND_MODULES, build_parser, main
 
 
 def test_every_command_registers():
+    """The parser's commands are exactly the command table, in its order (nothing missing, nothing
+    registered twice or from elsewhere)."""
+    import argparse
+
     parser = build_parser()
-    text = parser.format_help()
-    for name in COMMAND_MODULES:
-        assert name in text
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert len(subs) == 1
+    assert list(subs[0].choices) == list(COMMAND_MODULES)
 
 
 def test_no_command_prints_help_and_exits_2(capsys):

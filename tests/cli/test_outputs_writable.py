@@ -1,4 +1,4 @@
-"""Every command proves its outputs writable before any work (issue #24): an output under a regular
+"""Every command proves its outputs writable before any work: an output under a regular
 file, under /proc or (for a user other than root) under a read-only folder is exit 2 and one line
 naming the flag and the path, before a model, a dataset or an input file is read.
 

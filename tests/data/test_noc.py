@@ -48,17 +48,17 @@ def test_derived_nocs_equal_rendered_nocs_and_perturbed_poses_are_rejected(rende
     mask = out.instance == 1
     assert mask.sum() > 2000 and mesh.largest_extent < 1.0
     rendered = noc_from_points(out.points_cad, mesh)
-    derived = derive_noc(out.depth, mask, cam, T, mesh)
+    derived = derive_noc(out.depth, mask, cam, T_cam_from_cad=T, mesh=mesh)
     assert np.isnan(derived[~mask]).all()
     ok = verify_noc(derived, rendered, mask)
     assert ok.accepted and ok.mean_error < 0.01 and ok.n_pixels == mask.sum()
     # 10 cm translation
     T_shift = Transform9D(T.R, T.t + np.array([0.1, 0.0, 0.0]), T.s)
-    bad = verify_noc(derive_noc(out.depth, mask, cam, T_shift, mesh), rendered, mask)
+    bad = verify_noc(derive_noc(out.depth, mask, cam, T_cam_from_cad=T_shift, mesh=mesh), rendered, mask)
     assert not bad.accepted and bad.mean_error > 0.1
     # 15 degrees about the camera's x axis (through the CAD origin)
     T_rot = Transform9D(rotation_about_axis([1, 0, 0], np.radians(15)) @ T.R, T.t, T.s)
-    bad = verify_noc(derive_noc(out.depth, mask, cam, T_rot, mesh), rendered, mask)
+    bad = verify_noc(derive_noc(out.depth, mask, cam, T_cam_from_cad=T_rot, mesh=mesh), rendered, mask)
     assert not bad.accepted and bad.mean_error > 0.1
 
 
@@ -69,8 +69,8 @@ def test_verify_without_pixels_and_bad_shapes():
     with pytest.raises(InputError):
         verify_noc(a, a[:3], np.ones((4, 5), bool))
     with pytest.raises(InputError):
-        derive_noc(np.zeros((4, 5)), np.ones((4, 5), bool), Camera(10, 10, 2, 2, 6, 5), Transform9D.identity(),
-                   make_object("bin", 0).mesh)
+        derive_noc(np.zeros((4, 5)), np.ones((4, 5), bool), Camera(10, 10, 2, 2, 6, 5),
+                   T_cam_from_cad=Transform9D.identity(), mesh=make_object("bin", 0).mesh)
 
 
 def test_frame_drop_threshold():

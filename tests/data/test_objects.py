@@ -20,7 +20,7 @@ CFG = ObjectRenderConfig(size=96, min_object_pixels=100)
 def test_nocs_map_back_onto_their_pixels(renderer):
     rng = np.random.default_rng(3)
     for _ in range(4):
-        f = sample_object_render(renderer, rng, "train", CFG)
+        f = sample_object_render(renderer, rng, "train", cfg=CFG)
         ys, xs = np.nonzero(f.masks == 1)
         assert ys.size >= 100
         noc = f.noc[ys, xs]
@@ -37,8 +37,8 @@ def test_nocs_map_back_onto_their_pixels(renderer):
 
 
 def test_same_seed_same_render_and_splits_use_their_shape_seeds(renderer):
-    a = sample_object_render(renderer, np.random.default_rng(5), "val", CFG)
-    b = sample_object_render(renderer, np.random.default_rng(5), "val", CFG)
+    a = sample_object_render(renderer, np.random.default_rng(5), "val", cfg=CFG)
+    b = sample_object_render(renderer, np.random.default_rng(5), "val", cfg=CFG)
     assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.masks, b.masks)
     assert np.array_equal(np.isnan(a.noc), np.isnan(b.noc))
     seed = int(a.mesh.name.split("-")[1])

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from sufleca.data.procedural import CATEGORIES, SYMMETRY, make_object, mesh_id, pattern
+from sufleca.data.appearance import pattern
+from sufleca.data.procedural import CATEGORIES, SYMMETRY, make_object, mesh_id
 from sufleca.errors import InputError
 from sufleca.geometry.transforms import rotation_about_axis
 

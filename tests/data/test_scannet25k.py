@@ -50,7 +50,7 @@ class _OracleAligner:
         self.frames = list(frames)
         self.wrong = wrong
 
-    def align_many(self, image, depth, camera, masks, cads, scores):
+    def align_many(self, image, depth, camera, *, masks, cads, detection_scores):
         out = []
         for m in masks:
             for f in self.frames:
@@ -65,7 +65,7 @@ class _OracleAligner:
 
 
 class _FailingAligner:
-    def align_many(self, image, depth, camera, masks, cads, scores):
+    def align_many(self, image, depth, camera, *, masks, cads, detection_scores):
         return [AlignmentResult("ransac_failed", message="forced") for _ in masks]
 
 

@@ -1,5 +1,5 @@
 """ScanNet25k intrinsics files: a ScanNet 4x4 is read, a K the camera cannot represent is refused
-naming the file (issue #24)."""
+naming the file."""
 
 import json
 

@@ -2,12 +2,12 @@ import numpy as np
 import pytest
 
 from sufleca.data.dataset import CATEGORIES, FrameDataset
+from sufleca.data.make import make_dataset
 from sufleca.data.noc import noc_from_points
 from sufleca.data.synthetic import (
     SPLITS,
     SceneConfig,
     make_counterpart,
-    make_dataset,
     make_scene,
     rectangles_overlap,
     render_frame,

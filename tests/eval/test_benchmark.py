@@ -8,16 +8,13 @@ from sufleca.cli import main
 from sufleca.data.dataset import Frame, FrameDataset, ObjectAnnotation, write_frame, write_info
 from sufleca.errors import InputError, StaleCacheError
 from sufleca.eval.benchmark import (
-    LADDERS,
-    VARIANTS,
-    Variant,
     export_predictions,
     gt_index,
     read_export,
-    resolve_variants,
     run_benchmark,
     score_variant,
 )
+from sufleca.eval.variants import LADDERS, VARIANTS, Variant, resolve_variants
 from sufleca.geometry.transforms import rotation_about_axis
 from sufleca.render.mesh import Mesh, save_mesh
 from sufleca.types import AlignmentResult, Camera, Transform9D
@@ -109,7 +106,7 @@ def ds(tmp_path):
 def test_gt_poses_score_100_percent(ds, tmp_path):
     gt = gt_index(ds)
     assert len(gt) == 6 and gt[0].key == "000000/1"
-    recs = export_predictions(ds, OracleAligner(ds), "oracle", tmp_path / "e.jsonl", gt, progress=False)
+    recs = export_predictions(ds, OracleAligner(ds), "oracle", path=tmp_path / "e.jsonl", gt=gt, progress=False)
     s = score_variant(gt, recs)
     assert s["cat_acc"] == 100.0 and s["inst_acc"] == 100.0
     assert s["per_category"] == {"chair": 100.0, "table": 100.0}
@@ -120,10 +117,10 @@ def test_gt_poses_score_100_percent(ds, tmp_path):
 
 def test_symmetric_turn_still_correct_and_perturbation_counts(ds, tmp_path):
     gt = gt_index(ds)
-    sym = export_predictions(ds, OracleAligner(ds, sym_turn=True), "sym", tmp_path / "a.jsonl", gt, progress=False)
+    sym = export_predictions(ds, OracleAligner(ds, sym_turn=True), "sym", path=tmp_path / "a.jsonl", gt=gt, progress=False)
     assert score_variant(gt, sym)["inst_acc"] == 100.0
     off = OracleAligner(ds, "hash-b", perturb={"table": np.array([0.3, 0.0, 0.0])})
-    s = score_variant(gt, export_predictions(ds, off, "off", tmp_path / "b.jsonl", gt, progress=False))
+    s = score_variant(gt, export_predictions(ds, off, "off", path=tmp_path / "b.jsonl", gt=gt, progress=False))
     assert s["per_category"] == {"chair": 100.0, "table": 0.0}
     assert s["cat_acc"] == 50.0 and s["inst_acc"] == 50.0
     assert s["median_errors"]["table"]["translation_cm"] == pytest.approx(30.0)
@@ -135,7 +132,7 @@ def test_symmetric_turn_still_correct_and_perturbation_counts(ds, tmp_path):
 def test_failures_are_wrong_with_infinite_errors(ds, tmp_path):
     gt = gt_index(ds)
     fail = OracleAligner(ds, status="too_few_matches")
-    s = score_variant(gt, export_predictions(ds, fail, "fail", tmp_path / "f.jsonl", gt, progress=False))
+    s = score_variant(gt, export_predictions(ds, fail, "fail", path=tmp_path / "f.jsonl", gt=gt, progress=False))
     assert s["cat_acc"] == 0.0 and s["inst_acc"] == 0.0
     assert s["median_errors"]["all"] == {"translation_cm": None, "rotation_deg": None, "scale_pct": None}
     assert s["status_counts"] == {"too_few_matches": 6}
@@ -144,17 +141,17 @@ def test_failures_are_wrong_with_infinite_errors(ds, tmp_path):
 def test_export_reused_when_hash_matches_and_rebuilt_when_stale(ds, tmp_path):
     path = tmp_path / "exports" / "full.jsonl"
     a = OracleAligner(ds, "hash-a")
-    first = export_predictions(ds, a, "full", path, progress=False)
+    first = export_predictions(ds, a, "full", path=path, progress=False)
     assert a.calls == 6 and len(read_export(path)) == 6
     assert {r["config_hash"] for r in read_export(path)} == {"hash-a"}
     again = OracleAligner(ds, "hash-a")
-    assert export_predictions(ds, again, "full", path, progress=False) == first
+    assert export_predictions(ds, again, "full", path=path, progress=False) == first
     assert again.calls == 0  # reused
     with pytest.raises(StaleCacheError, match="config hash hash-a != hash-b"):
-        export_predictions(ds, OracleAligner(ds, "hash-b"), "full", path, on_stale="error", progress=False)
+        export_predictions(ds, OracleAligner(ds, "hash-b"), "full", path=path, on_stale="error", progress=False)
     assert again.calls == 0 and {r["config_hash"] for r in read_export(path)} == {"hash-a"}
     b = OracleAligner(ds, "hash-b")
-    rebuilt = export_predictions(ds, b, "full", path, progress=False)
+    rebuilt = export_predictions(ds, b, "full", path=path, progress=False)
     assert b.calls == 6 and {r["config_hash"] for r in rebuilt} == {"hash-b"}
     assert {r["config_hash"] for r in read_export(path)} == {"hash-b"}
 
@@ -162,25 +159,25 @@ def test_export_reused_when_hash_matches_and_rebuilt_when_stale(ds, tmp_path):
 def test_export_of_another_dataset_is_stale(ds, tmp_path):
     other = make_dataset(tmp_path / "other", n_frames=2, split="val")
     path = tmp_path / "e.jsonl"
-    export_predictions(other, OracleAligner(other), "full", path, progress=False)
+    export_predictions(other, OracleAligner(other), "full", path=path, progress=False)
     with pytest.raises(StaleCacheError, match="dataset"):
-        export_predictions(ds, OracleAligner(ds), "full", path, on_stale="error", progress=False)
+        export_predictions(ds, OracleAligner(ds), "full", path=path, on_stale="error", progress=False)
 
 
 def test_interrupted_export_is_resumed(ds, tmp_path):
     path = tmp_path / "e.jsonl"
-    export_predictions(ds, OracleAligner(ds), "full", path, progress=False)
+    export_predictions(ds, OracleAligner(ds), "full", path=path, progress=False)
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])  # cut off mid-record
     a = OracleAligner(ds)
-    recs = export_predictions(ds, a, "full", path, progress=False)
+    recs = export_predictions(ds, a, "full", path=path, progress=False)
     assert a.calls == 3 and len(recs) == 6 and len(read_export(path)) == 6
     assert score_variant(gt_index(ds), recs)["inst_acc"] == 100.0
 
 
 def test_align_many_is_used_once_per_frame(ds, tmp_path):
     a = BatchOracle(ds)
-    export_predictions(ds, a, "full", tmp_path / "e.jsonl", progress=False)
+    export_predictions(ds, a, "full", path=tmp_path / "e.jsonl", progress=False)
     assert a.batches == 3 and a.calls == 6
 
 
@@ -199,7 +196,7 @@ class PoolingOracle(OracleAligner):
 
 def test_render_pools_are_built_before_timed_alignment(ds, tmp_path):
     a = PoolingOracle(ds)
-    export_predictions(ds, a, "full", tmp_path / "e.jsonl", progress=False)
+    export_predictions(ds, a, "full", path=tmp_path / "e.jsonl", progress=False)
     assert a.events[0][0] == "pool" and [e[0] for e in a.events].count("pool") == 1  # one CAD file
     assert [e[0] for e in a.events[1:]] == ["align"] * 6
 
@@ -207,7 +204,7 @@ def test_render_pools_are_built_before_timed_alignment(ds, tmp_path):
 def test_limit_and_missing_predictions(ds, tmp_path):
     gt = gt_index(ds, limit=3)
     assert [g.key for g in gt] == ["000000/1", "000000/2", "000001/1"]
-    recs = export_predictions(ds, OracleAligner(ds), "full", tmp_path / "e.jsonl", gt, progress=False)
+    recs = export_predictions(ds, OracleAligner(ds), "full", path=tmp_path / "e.jsonl", gt=gt, progress=False)
     assert len(recs) == 3
     with pytest.raises(InputError, match="no prediction for 3"):
         score_variant(gt_index(ds), recs)
@@ -225,7 +222,7 @@ def test_run_benchmark_writes_results(ds, tmp_path):
         return al
 
     out, res = tmp_path / "out", tmp_path / "results"
-    summary = run_benchmark(ds, out, ["nn", "full"], aligner_factory=factory, results_dir=res, progress=False)
+    summary = run_benchmark(ds, out, variants=["nn", "full"], aligner_factory=factory, results_dir=res, progress=False)
     assert set(summary["variants"]) == {"nn", "full"}
     assert summary["n_instances"] == 6 and summary["split"] == "test" and summary["seed"] == 7
     full, nn = summary["variants"]["full"], summary["variants"]["nn"]
@@ -239,7 +236,7 @@ def test_run_benchmark_writes_results(ds, tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "exports" / "nn.jsonl").is_file() and (out / "instances_full.json").is_file()
     # a second run reuses both exports
-    run_benchmark(ds, out, ["nn", "full"], aligner_factory=factory, progress=False, plot=False)
+    run_benchmark(ds, out, variants=["nn", "full"], aligner_factory=factory, progress=False, plot=False)
     assert [a.calls for a in made] == [6, 6, 0, 0]
 
 
@@ -255,10 +252,11 @@ def test_variants():
     full = VARIANTS["full"].aligner_config().verify
     assert full.active and full.mode == "render" and full.n_views == 3
     points = VARIANTS["points"].aligner_config().verify
-    assert points.mode == "points" and (points.n_views, points.turns, points.free_space_weight) == (3, 1, 0.0)
+    assert points.mode == "points" and (points.n_views, points.points.turns, points.points.free_space_weight) == (3, 1, 0.0)
     assert not VARIANTS["paper"].aligner_config().verify.active
     turns = VARIANTS["turns"].aligner_config().verify
-    assert (turns.n_views, turns.turns, turns.refine_iters) == (3, 2, 10) and turns.free_space_weight > 0
+    assert (turns.n_views, turns.points.turns, turns.points.refine_iters) == (3, 2, 10)
+    assert turns.points.free_space_weight > 0
     assert VARIANTS["nn"].aligner_config().matcher.method == "nn"
     assert not VARIANTS["mutual_knn"].aligner_config().filter.enabled
     assert VARIANTS["full"].aligner_config().filter.enabled and VARIANTS["untrained"].features == "untrained"
@@ -309,7 +307,7 @@ def test_real_aligner_through_the_factory(ds, tmp_path):
     from sufleca.eval.benchmark import make_aligner_factory
 
     factory = make_aligner_factory("random", pool_cache=tmp_path / "pools")
-    summary = run_benchmark(ds, tmp_path / "out", ["full", "mutual_knn"], aligner_factory=factory,
+    summary = run_benchmark(ds, tmp_path / "out", variants=["full", "mutual_knn"], aligner_factory=factory,
                             progress=False, plot=False)
     full, mk = summary["variants"]["full"], summary["variants"]["mutual_knn"]
     assert full["status_counts"] == {"insufficient_observation": 6} and full["inst_acc"] == 0.0

@@ -98,11 +98,11 @@ def test_geometric_metrics_identity_and_offset():
     mesh = asymmetric_mesh()
     cfg = GeometricConfig(n_points=1500, n_surface_samples=15000)
     T = Transform9D(rotation_about_axis([0, 1, 0], 0.4), np.array([1.0, 0.0, 2.0]), np.array([1.2, 0.9, 1.0]))
-    same = geometric_metrics(mesh, T, mesh, T, cfg)
+    same = geometric_metrics(mesh, T, mesh_gt=mesh, T_world_from_cad_gt=T, config=cfg)
     assert same["iou_3d"] == pytest.approx(1.0) and same["add_s"] == 0.0 and same["add_s_ok"]
     assert same["icp_rot_deg"] == pytest.approx(0.0, abs=1e-6)
     shifted = Transform9D(T.R, T.t + [0.3, 0, 0], T.s)
-    far = geometric_metrics(mesh, shifted, mesh, T, cfg)
+    far = geometric_metrics(mesh, shifted, mesh_gt=mesh, T_world_from_cad_gt=T, config=cfg)
     assert far["iou_3d"] < 0.8 and far["add_s"] > 0.05
 
 

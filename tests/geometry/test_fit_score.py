@@ -32,7 +32,7 @@ def _numerical_jacobian(p, q, T, h=1e-6):
 
 
 def test_matches_numerical_jacobian():
-    """Eq. 11 against Λ built from a finite-difference Jacobian of the residuals."""
+    """The fit score (docs/method.md, 9. Fit score) against Λ built from a finite-difference Jacobian of the residuals."""
     rng = np.random.default_rng(0)
     p, q, T = _problem(rng, 40, 0.01)
     T = refit_anisotropic(p, q)

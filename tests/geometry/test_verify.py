@@ -65,7 +65,7 @@ def test_turned_pose_keeps_the_posed_box_and_turns_about_up():
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     box = T.apply(corners)
     for k in range(4):
-        Tk = turned_pose(T, k, lo, hi)
+        Tk = turned_pose(T, k, lo_cad=lo, hi_cad=hi)
         # the same region of the camera frame: the posed corners are the same set
         d = np.linalg.norm(Tk.apply(corners)[:, None] - box[None], axis=2)
         assert d.min(axis=1).max() < 1e-9
@@ -73,9 +73,9 @@ def test_turned_pose_keeps_the_posed_box_and_turns_about_up():
         assert np.allclose(Tk.R[:, 1], T.R[:, 1])
         c = np.clip(Tk.R[:, 2] @ T.R[:, 2], -1, 1)
         assert np.degrees(np.arccos(c)) == pytest.approx([0, 90, 180, 90][k], abs=1e-6)
-    assert turned_pose(T, 4, lo, hi) is T
+    assert turned_pose(T, 4, lo_cad=lo, hi_cad=hi) is T
     with pytest.raises(InputError, match="lo_cad"):
-        turned_pose(T, 1, hi, lo)
+        turned_pose(T, 1, lo_cad=hi, hi_cad=lo)
 
 
 def test_free_space_violation_separates_the_true_pose_from_a_pose_in_front():
@@ -92,16 +92,16 @@ def test_free_space_violation_separates_the_true_pose_from_a_pose_in_front():
     on_box = (np.abs(x * 2.7) <= 0.3) & (np.abs(y * 2.7) <= 0.3)
     depth = np.where(on_box, 2.7, 5.0).astype(np.float32)
     # (silhouette-edge samples can fall on background pixels: a few percent)
-    assert free_space_violation(depth, cam, P, T, 0.05) < 0.06
+    assert free_space_violation(depth, cam, P, T_cam_from_cad=T, tau=0.05) < 0.06
     # the same box 0.5 m nearer the camera and 0.4 m to the side floats in seen-through space
     moved = Transform9D.rigid(np.eye(3), np.array([0.4, 0.0, 2.5]))
-    assert free_space_violation(depth, cam, P, moved, 0.05) > 0.3
+    assert free_space_violation(depth, cam, P, T_cam_from_cad=moved, tau=0.05) > 0.3
     # invalid depth is not counted; bad input fails with the field's name
-    assert free_space_violation(np.zeros_like(depth), cam, P, moved, 0.05) == 0.0
+    assert free_space_violation(np.zeros_like(depth), cam, P, T_cam_from_cad=moved, tau=0.05) == 0.0
     with pytest.raises(InputError, match="depth"):
-        free_space_violation(depth[:10], cam, P, T, 0.05)
+        free_space_violation(depth[:10], cam, P, T_cam_from_cad=T, tau=0.05)
     with pytest.raises(InputError, match="tau"):
-        free_space_violation(depth, cam, P, T, 0.0)
+        free_space_violation(depth, cam, P, T_cam_from_cad=T, tau=0.0)
 
 
 def test_refine_translation_recovers_a_shift_and_keeps_rotation_and_scale():
@@ -115,12 +115,12 @@ def test_refine_translation_recovers_a_shift_and_keeps_rotation_and_scale():
     X = Q[(normals_cam[:, 2] < 0)] + rng.normal(0, 0.003, (int((normals_cam[:, 2] < 0).sum()), 3))
     off = Transform9D(T.R, T.t + np.array([0.04, -0.03, 0.05]), T.s)
     tau = agreement_threshold(X, 0.1, 0.02)
-    ref = refine_translation(X, P, off, tau, iters=20)
+    ref = refine_translation(X, P, off, tau=tau, iters=20)
     assert np.linalg.norm(ref.t - T.t) < 0.012 < np.linalg.norm(off.t - T.t)
     assert np.array_equal(ref.R, off.R) and np.array_equal(ref.s, off.s)
     assert surface_agreement(X, P, ref, tau) > surface_agreement(X, P, off, tau)
     with pytest.raises(InputError, match="tau"):
-        refine_translation(X, P, off, 0.0)
+        refine_translation(X, P, off, tau=0.0)
 
 
 def test_turned_pose_turns_about_the_given_up_axis():
@@ -130,7 +130,7 @@ def test_turned_pose_turns_about_the_given_up_axis():
 
     T = Transform9D(random_rotation(rng), rng.normal(size=3), np.array([1.1, 0.8, 1.3]))
     lo, hi = np.array([-0.2, -0.5, 0.0]), np.array([0.4, 0.3, 1.0])
-    Tk = turned_pose(T, 1, lo, hi, np.array([0.0, 0.0, 1.0]))
+    Tk = turned_pose(T, 1, lo_cad=lo, hi_cad=hi, up_cad=np.array([0.0, 0.0, 1.0]))
     # the CAD's up axis maps to the same camera direction: the turn is about it
     np.testing.assert_allclose(Tk.R @ [0, 0, 1], T.R @ [0, 0, 1], atol=1e-12)
     ext = hi - lo
@@ -139,4 +139,4 @@ def test_turned_pose_turns_about_the_given_up_axis():
     a, b = T.apply(corners), Tk.apply(corners)
     np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-9)  # the same posed box
     with pytest.raises(InputError, match="up_cad"):
-        turned_pose(T, 1, lo, hi, np.array([0.0, 0.7, 0.7]))
+        turned_pose(T, 1, lo_cad=lo, hi_cad=hi, up_cad=np.array([0.0, 0.7, 0.7]))

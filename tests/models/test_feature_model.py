@@ -307,4 +307,4 @@ def test_retrieval_refuses_an_rgbn_model():
 
     m = _model(TINY_RGBN, noc=False).eval()
     with pytest.raises(InputError, match="retrieval reads RGB only"):
-        describe_crops(m, np.stack([_image(64, 64)]), [np.ones((64, 64), bool)], IndexConfig())
+        describe_crops(m, np.stack([_image(64, 64)]), [np.ones((64, 64), bool)], config=IndexConfig())

@@ -246,7 +246,7 @@ def test_cad_units_check_names_the_scale():
 
 
 # --------------------------------------------------------------------------------------------
-# OBJ relative (negative) indices, degenerate meshes, file modes (issue #24)
+# OBJ relative (negative) indices, degenerate meshes, file modes
 # --------------------------------------------------------------------------------------------
 CUBE_V = np.array([[x, y, z] for x in (0.0, 0.4) for y in (0.0, 0.6) for z in (0.0, 0.2)])
 CUBE_QUADS = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])

@@ -56,7 +56,7 @@ def make_synthetic_index(n_cads=30, views=6, dim=16, categories=("chair", "table
     patches = (patches / np.linalg.norm(patches, axis=1, keepdims=True)).astype(np.float16)
     icfg = IndexConfig(ann=ann, exact_max=exact_max)
     meta = {"weights_hash": "aaaa", "featurizer": "FakeFeaturizer", "input_size": 64, "dim": dim,
-            "key": index_key("aaaa", 64, dim, TemplateConfig(), icfg),
+            "key": index_key("aaaa", 64, dim, template_config=TemplateConfig(), index_config=icfg),
             "template_config": TemplateConfig().to_dict(), "index_config": icfg.to_dict(), "build_seconds": 0.0}
     return RetrievalIndex(meta=meta, cads=cads, pooled=pooled, template_cad=np.repeat(np.arange(n_cads), views),
                           template_view=np.tile(np.arange(views), n_cads), patch_start=starts, patch_count=counts,

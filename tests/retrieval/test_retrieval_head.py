@@ -156,21 +156,22 @@ def test_head_cads_are_distinct_per_category_and_split_disjoint():
 def test_make_head_data_shapes_and_determinism(silhouette_featurizer, renderer_for):
     renderer_for(80)  # skips without an OpenGL context
     cads = [("chair", 11), ("table", 12)]
-    d = make_head_data(silhouette_featurizer, cads, 2, "train", 0, progress=False)
+    d = make_head_data(silhouette_featurizer, cads, 2, split="train", seed=0, progress=False)
     assert sorted(set(d.queries.cad.tolist())) == [0, 1] and (np.bincount(d.queries.cad) == 2).all()
     assert np.bincount(d.templates.cad).tolist() == [48, 48]
     assert d.templates.patches.shape[1] == silhouette_featurizer.dim
     assert (d.templates.count >= 1).all() and d.templates.count.sum() == d.templates.patches.shape[0]
     assert d.templates.pos.shape == (d.templates.patches.shape[0], 2) and np.abs(d.templates.pos).max() <= 0.5
     assert np.abs(d.queries.pos.astype(np.float32)).mean() > 0.1  # real positions, not the default centre
-    d2 = make_head_data(silhouette_featurizer, cads, 2, "train", 0, progress=False)
+    d2 = make_head_data(silhouette_featurizer, cads, 2, split="train", seed=0, progress=False)
     assert np.array_equal(d.queries.patches, d2.queries.patches)
     # a query is nearer its own CAD's best view than the other CAD's in most cases (silhouettes)
     assert retrieval_accuracy(None, d)["top1"] >= 0.5
 
 
 def test_patch_positions_and_a_position_head(base):
-    from sufleca.retrieval.head import patch_positions, position_features
+    from sufleca.retrieval.head import position_features
+    from sufleca.retrieval.pooling import patch_positions
 
     xy = patch_positions(np.array([[0, 0], [3, 1], [1, 3]]), (4, 4))  # (row, col) -> (x, y)
     assert np.allclose(xy, [[-0.375, -0.375], [-0.125, 0.375], [0.375, -0.125]])

@@ -109,11 +109,11 @@ def test_textured_new_views_retrieve_their_cad(library, silhouette_featurizer, r
     objs, idx = library
     ranks, gated_ok = [], []
     for cad_id, rgb, mask in query_views(objs, renderer_for(192)):
-        hits = retrieve(rgb, mask, idx, silhouette_featurizer, top=12)
+        hits = retrieve(rgb, mask, idx, featurizer=silhouette_featurizer, top=12)
         ids = [h.cad_id for h in hits]
         ranks.append(ids.index(cad_id) + 1 if cad_id in ids else 99)
         cat = cad_id.split("/")[0]
-        gated = retrieve(rgb, mask, idx, silhouette_featurizer, category=cat, top=3)
+        gated = retrieve(rgb, mask, idx, featurizer=silhouette_featurizer, category=cat, top=3)
         gated_ok.append(all(h.category == cat for h in gated) and len(gated) == 3)
     ranks = np.array(ranks)
     assert len(ranks) == 24 and all(gated_ok)
@@ -131,7 +131,7 @@ def test_ann_search_equals_brute_force_on_the_library(library, silhouette_featur
                           patch_start=idx.patch_start, patch_count=idx.patch_count, patches=idx.patches)
     assert hnsw.ann_kind("chair") == "hnsw"
     for _, rgb, mask in query_views(objs, renderer_for(192), n_per_cad=1, seed=7):
-        q = describe_query(rgb, mask, idx, silhouette_featurizer)
+        q = describe_query(rgb, mask, idx, featurizer=silhouette_featurizer)
         a = search(q, hnsw, top=12)
         b = search(q, idx, top=12, config=SearchConfig(exact=True))
         assert [(h.cad_id, h.best_view, h.score) for h in a] == [(h.cad_id, h.best_view, h.score) for h in b]
@@ -146,9 +146,10 @@ def test_template_view_queries_itself_and_stale_featurizer_is_refused(library, s
     side = round(idx.template_config.render_scale * idx.input_size)
     ts = render_templates(objs["table/2"].mesh, Renderer(side, side), idx.template_config, idx.input_size)
     hits = retrieve(ts.crops[5], np.ones(ts.crops[5].shape[:2], bool) & (ts.crops[5] != 128).any(-1), idx,
-                    silhouette_featurizer, top=1)
+                    featurizer=silhouette_featurizer, top=1)
     assert hits[0].cad_id == "table/2"
     with pytest.raises(StaleCacheError):
-        retrieve(ts.crops[5], np.ones((64, 64), bool), idx, RandomProjectionFeaturizer(input_size=64, dim=32), top=1)
+        retrieve(ts.crops[5], np.ones((64, 64), bool), idx, featurizer=RandomProjectionFeaturizer(input_size=64, dim=32),
+                 top=1)
     with pytest.raises(InputError):
-        retrieve(ts.crops[5], np.zeros((64, 64), bool), idx, silhouette_featurizer)
+        retrieve(ts.crops[5], np.zeros((64, 64), bool), idx, featurizer=silhouette_featurizer)

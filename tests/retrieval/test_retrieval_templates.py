@@ -81,26 +81,26 @@ def test_object_crop_known_answer():
     img[..., 0] = np.arange(60)[None, :]
     mask = np.zeros((40, 60), bool)
     mask[5:15, 20:30] = True
-    crop, cmask = object_crop(img, mask, 10, 0.0, (7, 8, 9))
+    crop, cmask = object_crop(img, mask, 10, margin=0.0, background=(7, 8, 9))
     assert cmask.shape == (10, 10) and cmask.all()
     np.testing.assert_array_equal(crop[..., 0], np.tile(np.arange(20, 30), (10, 1)))
     mask[6, 21] = False  # a hole is painted with the background
-    crop, cmask = object_crop(img, mask, 10, 0.0, (7, 8, 9))
+    crop, cmask = object_crop(img, mask, 10, margin=0.0, background=(7, 8, 9))
     assert crop[1, 1].tolist() == [7, 8, 9] and not cmask[1, 1]
     # margin 0.5 doubles the side (10 -> 20), resized to 20: everything off the mask is background
-    crop, cmask = object_crop(img, mask, 20, 0.5, (7, 8, 9))
+    crop, cmask = object_crop(img, mask, 20, margin=0.5, background=(7, 8, 9))
     assert cmask.shape == (20, 20) and cmask.sum() == 99
     assert (crop[~cmask] == [7, 8, 9]).all()
     np.testing.assert_array_equal(crop[5:15, 5:15][cmask[5:15, 5:15], 0], img[5:15, 20:30][mask[5:15, 20:30], 0])
     # a box past the image border is padded (and painted) too
     mask[:] = False
     mask[0:10, 50:60] = True
-    crop, cmask = object_crop(img, mask, 20, 0.5, (7, 8, 9))
+    crop, cmask = object_crop(img, mask, 20, margin=0.5, background=(7, 8, 9))
     assert cmask.sum() == 100 and (crop[~cmask] == [7, 8, 9]).all()
     with pytest.raises(InputError, match="empty"):
-        object_crop(img, np.zeros((40, 60), bool), 8, 0.1, (0, 0, 0))
+        object_crop(img, np.zeros((40, 60), bool), 8, margin=0.1, background=(0, 0, 0))
     with pytest.raises(InputError, match="does not match"):
-        object_crop(img, np.ones((40, 59), bool), 8, 0.1, (0, 0, 0))
+        object_crop(img, np.ones((40, 59), bool), 8, margin=0.1, background=(0, 0, 0))
 
 
 def test_render_templates_are_grey_object_centred_crops(renderer_for):

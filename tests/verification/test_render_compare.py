@@ -67,9 +67,9 @@ def test_turned_hypothesis_is_turned_back(chair_scene, k):
     """A fit turned by 90 or 180 degrees about up: the stage picks the true pose."""
     mesh, T_true, mask, depth, X = chair_scene
     lo, hi = mesh.bounds
-    T_wrong = turned_pose(T_true, k, lo, hi, mesh.up)
-    view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
-    out = verify_render(mesh, [(0, T_wrong)], view, X, CFG, BOUNDS)
+    T_wrong = turned_pose(T_true, k, lo_cad=lo, hi_cad=hi, up_cad=mesh.up)
+    view = crop_view(mask, depth, CAM, size=CFG.size, margin=CFG.crop_margin)
+    out = verify_render(mesh, [(0, T_wrong)], view, X_obs_cam=X, cfg=CFG, scale_bounds=BOUNDS)
     assert out.chosen.turn_deg == (360 - 90 * k) % 360
     t_err, r_err, s_err = _errors(out.T_cam_from_cad, T_true)
     assert r_err < 2.0 and t_err < 0.02 and s_err < 3.0
@@ -83,10 +83,10 @@ def test_turns_follow_the_mesh_up_axis():
     mesh = Mesh(base.vertices @ R.T, base.faces, vertex_colors=base.vertex_colors, up_axis="+z", name="chair_z")
     T_true, mask, depth, X = _scene(mesh)
     lo, hi = mesh.bounds
-    T_wrong = turned_pose(T_true, 1, lo, hi, mesh.up)
+    T_wrong = turned_pose(T_true, 1, lo_cad=lo, hi_cad=hi, up_cad=mesh.up)
     np.testing.assert_allclose(T_wrong.R.T @ T_true.R @ np.array([0.0, 0.0, 1.0]), [0, 0, 1], atol=1e-9)
-    view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
-    out = verify_render(mesh, [(0, T_wrong)], view, X, CFG, BOUNDS)
+    view = crop_view(mask, depth, CAM, size=CFG.size, margin=CFG.crop_margin)
+    out = verify_render(mesh, [(0, T_wrong)], view, X_obs_cam=X, cfg=CFG, scale_bounds=BOUNDS)
     assert out.chosen.turn_deg == 270
     assert rotation_angle_deg(out.T_cam_from_cad.R, T_true.R) < 2.0
 
@@ -112,13 +112,13 @@ def test_refinement_recovers_a_perturbed_pose(category, occluded):
     if occluded:
         full = _scene(mesh)[1]
         assert 0.2 < 1 - mask.sum() / full.sum() < 0.45  # the occluder hides about a third
-    view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
+    view = crop_view(mask, depth, CAM, size=CFG.size, margin=CFG.crop_margin)
     T0 = _perturbed(T_true)
     tau = 0.02
-    s0, out0 = score_pose(mesh, T0, view, tau, WEIGHTS)
+    s0, out0 = score_pose(mesh, T0, view, tau=tau, weights=WEIGHTS)
     X = X[np.linspace(0, len(X) - 1, CFG.max_observed_points).astype(int)]
-    ref = refine_pose(mesh, T0, s0, out0, view, X, tau, WEIGHTS, rounds=12, icp_steps=3,
-                      scale_bounds=BOUNDS)
+    ref = refine_pose(mesh, T0, s0, start_render=out0, view=view, X_obs_cam=X, tau=tau, weights=WEIGHTS,
+                      rounds=12, icp_steps=3, scale_bounds=BOUNDS)
     t_err, r_err, s_err = _errors(ref.T_cam_from_cad, T_true)
     if occluded:  # every error shrinks from the start's 5 cm, 8 degrees, 10 %; the rotation is exact
         assert t_err < 0.04 and r_err < 1.0 and s_err < 9.0, (t_err, r_err, s_err)
@@ -132,28 +132,28 @@ def test_free_space_and_occluders():
     occluder in front of the object does not lower the true pose's free-space term."""
     mesh = make_object("cabinet", 2).mesh
     T_true, mask, depth, _ = _scene(mesh)
-    view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
-    true_score, _ = score_pose(mesh, T_true, view, 0.02, WEIGHTS)
+    view = crop_view(mask, depth, CAM, size=CFG.size, margin=CFG.crop_margin)
+    true_score, _ = score_pose(mesh, T_true, view, tau=0.02, weights=WEIGHTS)
     shifted = Transform9D(T_true.R, T_true.t + np.array([0.25, 0.0, -0.3]), T_true.s)  # sideways, nearer
-    bad, _ = score_pose(mesh, shifted, view, 0.02, WEIGHTS)
+    bad, _ = score_pose(mesh, shifted, view, tau=0.02, weights=WEIGHTS)
     assert bad.free_space > 0.2 and bad.score < true_score.score - 0.3
     assert true_score.free_space < 0.02 and true_score.depth_agreement > 0.9
     T_occ, mask_o, depth_o, _ = _scene(mesh, occluder=True)
-    view_o = crop_view(mask_o, depth_o, CAM, CFG.size, CFG.crop_margin)
-    occ_score, _ = score_pose(mesh, T_occ, view_o, 0.02, WEIGHTS)
+    view_o = crop_view(mask_o, depth_o, CAM, size=CFG.size, margin=CFG.crop_margin)
+    occ_score, _ = score_pose(mesh, T_occ, view_o, tau=0.02, weights=WEIGHTS)
     assert occ_score.free_space < 0.02  # rendered pixels behind the occluder are not violations
     assert occ_score.depth_agreement > 0.9 and occ_score.silhouette > 0.9
 
 
 def test_a_pose_that_renders_nothing_fails_quietly_and_results_repeat(chair_scene):
     mesh, T_true, mask, depth, X = chair_scene
-    view = crop_view(mask, depth, CAM, CFG.size, CFG.crop_margin)
+    view = crop_view(mask, depth, CAM, size=CFG.size, margin=CFG.crop_margin)
     behind = Transform9D(T_true.R, T_true.t * np.array([1, 1, -1]), T_true.s)
-    sc, out = score_pose(mesh, behind, view, 0.02, WEIGHTS)
+    sc, out = score_pose(mesh, behind, view, tau=0.02, weights=WEIGHTS)
     assert sc.score == FAILED_SCORE and sc.failed and out is None
     aside = Transform9D(T_true.R, T_true.t + np.array([5.0, 0.0, 0.0]), T_true.s)  # outside the crop
-    assert score_pose(mesh, aside, view, 0.02, WEIGHTS)[0].failed
-    a = verify_render(mesh, [(0, behind), (1, T_true)], view, X, CFG, BOUNDS)
-    b = verify_render(mesh, [(0, behind), (1, T_true)], view, X, CFG, BOUNDS)
+    assert score_pose(mesh, aside, view, tau=0.02, weights=WEIGHTS)[0].failed
+    a = verify_render(mesh, [(0, behind), (1, T_true)], view, X_obs_cam=X, cfg=CFG, scale_bounds=BOUNDS)
+    b = verify_render(mesh, [(0, behind), (1, T_true)], view, X_obs_cam=X, cfg=CFG, scale_bounds=BOUNDS)
     assert a.chosen.view == 1 and a.to_dict() == b.to_dict()
     np.testing.assert_array_equal(a.T_cam_from_cad.matrix(), b.T_cam_from_cad.matrix())

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from sufleca.data.dataset import FrameDataset
+from sufleca.data.make import make_dataset
 from sufleca.data.scannet25k import ScanNet25k, export_scannet25k, scene_name
-from sufleca.data.synthetic import SceneConfig, make_dataset
+from sufleca.data.synthetic import SceneConfig
 from sufleca.eval.scan2cad import read_annotations
 from sufleca.geometry.transforms import quat_from_matrix
 from sufleca.render.mesh import load_mesh

@@ -19,8 +19,8 @@ import threading
 from ..errors import SuflecaError
 
 # Subcommand modules, in the order ``sufleca --help`` lists them.
-COMMAND_MODULES = ("demo", "align", "predict", "pool", "data", "train", "eval", "bench", "index", "retrieve",
-                   "view")
+COMMAND_MODULES = ("demo", "align", "predict", "fuse", "pool", "data", "train", "eval", "bench", "index",
+                   "retrieve", "view")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

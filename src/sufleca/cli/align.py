@@ -8,6 +8,7 @@ import numpy as np
 
 from ..config import DEFAULT_VERIFY_TOP
 from ..errors import InputError
+from ..types import AlignmentResult, ResizeNote
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,25 +59,19 @@ def load_config_file(path: str | None):
     return AlignerConfig.from_dict(data)
 
 
-def run(args: argparse.Namespace) -> int:
+def read_inputs(args: argparse.Namespace):
+    """The checked inputs of ``sufleca align``: (image (H,W,3) uint8, depth (H,W) metres, mask (H,W)
+    bool, camera); an ``InputError`` in one line for anything wrong (shapes, an empty mask, no depth
+    in it, implausible depth units unless ``--no-unit-check``, a bad ``--cad-scale``)."""
     from ..io import (
         check_depth_units,
-        check_writable_dir,
         default_depth_scale,
         parse_intrinsics,
         read_depth,
         read_image,
         read_mask,
     )
-    from ..models.registry import resolve_device
-    from ..pool import default_cache_dir
-    from ..render.mesh import check_cad_units, load_mesh
-    from .outputs import prepare_out_dir, write_alignment_outputs
 
-    out = prepare_out_dir(args.out)
-    pool_cache = check_writable_dir(args.pool_cache if args.pool_cache is not None else default_cache_dir(),
-                                    "--pool-cache")
-    resolve_device(args.device)
     image = read_image(args.image)
     H, W = image.shape[:2]
     depth = read_depth(args.depth, args.depth_scale)
@@ -95,6 +90,42 @@ def run(args: argparse.Namespace) -> int:
         check_depth_units(depth, mask, args.depth, args.depth_scale or default_depth_scale(args.depth))
     if not (np.isfinite(args.cad_scale) and args.cad_scale > 0):
         raise InputError(f"--cad-scale: must be a positive number, got {args.cad_scale}")
+    return image, depth, mask, camera
+
+
+def align_retrieved_cad(args: argparse.Namespace, aligner, observation, model):
+    """``--index``: align the ``--verify-top`` best retrieved CADs, print one line per candidate and
+    return (the kept result, its mesh, its mesh path, the ``retrieval`` and ``candidates`` entries
+    of ``result.json``)."""
+    from ..retrieval.open import open_index
+    from ..retrieval.verified import align_retrieved
+
+    index, r_model = open_index(args.index, model, args.head)
+    cands, chosen = align_retrieved(aligner, observation, index, featurizer=r_model, k=args.verify_top,
+                                    category=args.category, up_axis=args.up_axis, cad_scale=args.cad_scale,
+                                    unit_check=not args.no_unit_check)
+    pick = cands[chosen if chosen is not None else 0]
+    extra = {"retrieval": [{"cad_id": c.hit.cad_id, "mesh_path": c.hit.mesh_path, "score": float(c.hit.score)}
+                           for c in cands],
+             "candidates": [c.to_dict() for c in cands]}
+    for c in cands:
+        print(f"candidate {c.hit.rank} {c.hit.cad_id}: retrieval {c.hit.score:.3f}, {c.result.status}, "
+              f"verification {'n/a' if c.score is None else f'{c.score:.3f}'}" + ("  <- chosen" if c.chosen else ""))
+    return pick.result, pick.mesh, pick.hit.mesh_path, extra
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..io import check_writable_dir
+    from ..models.registry import resolve_device
+    from ..pool import default_cache_dir
+    from ..render.mesh import check_cad_units, load_mesh
+    from .outputs import prepare_out_dir, write_alignment_outputs
+
+    out = prepare_out_dir(args.out)
+    pool_cache = check_writable_dir(args.pool_cache if args.pool_cache is not None else default_cache_dir(),
+                                    "--pool-cache")
+    resolve_device(args.device)
+    image, depth, mask, camera = read_inputs(args)
     config = load_config_file(args.config)
     up_cam = None if args.gravity is None else -parse_vector(args.gravity, "--gravity")
 
@@ -109,20 +140,7 @@ def run(args: argparse.Namespace) -> int:
     if args.cad is None:
         if args.index is None:
             raise InputError("--cad: give a CAD mesh, or --index to retrieve one")
-        from ..retrieval.head import open_index
-        from ..retrieval.verified import align_retrieved
-
-        index, r_model = open_index(args.index, model, args.head)
-        cands, chosen = align_retrieved(aligner, observation, index, r_model, args.verify_top, args.category,
-                                        args.up_axis, args.cad_scale, not args.no_unit_check)
-        pick = cands[chosen if chosen is not None else 0]
-        result, mesh, cad_path = pick.result, pick.mesh, pick.hit.mesh_path
-        payload_extra["retrieval"] = [{"cad_id": c.hit.cad_id, "mesh_path": c.hit.mesh_path,
-                                       "score": float(c.hit.score)} for c in cands]
-        payload_extra["candidates"] = [c.to_dict() for c in cands]
-        for c in cands:
-            print(f"candidate {c.hit.rank} {c.hit.cad_id}: retrieval {c.hit.score:.3f}, {c.result.status}, "
-                  f"verification {'n/a' if c.score is None else f'{c.score:.3f}'}" + ("  <- chosen" if c.chosen else ""))
+        result, mesh, cad_path, payload_extra = align_retrieved_cad(args, aligner, observation, model)
     else:
         cad_path = args.cad
         mesh = load_mesh(cad_path, up_axis=args.up_axis)
@@ -134,14 +152,15 @@ def run(args: argparse.Namespace) -> int:
     payload = result.to_dict()
     payload.update({"cad": str(cad_path), "cad_scale": args.cad_scale, "image": str(args.image)})
     payload.update(payload_extra)
-    resized = result.diagnostics.get("resized")
-    if resized:  # the pictures at the resolution it was aligned at (a full-size overlay costs gigabytes)
+    resized = result.resized
+    if resized is not None:  # the pictures at the resolution it was aligned at (a full-size overlay costs gigabytes)
         from ..geometry.resize import resize_frame
 
-        small = resize_frame(image, depth, [], camera=camera, width=resized["to"][0], height=resized["to"][1])
+        small = resize_frame(image, depth, [], camera=camera, width=resized.to[0], height=resized.to[1])
         image, camera = small.image, small.camera
-    written = write_alignment_outputs(out, image, camera, [result], [mesh], [mesh.name], payload)
-    if resized:
+    written = write_alignment_outputs(out, image, camera, results=[result], meshes=[mesh], labels=[mesh.name],
+                                      payload=payload)
+    if resized is not None:
         print(resize_note(resized))
     print(summary_line(result))
     if result.ok:
@@ -165,13 +184,13 @@ def parse_vector(text: str, flag: str) -> np.ndarray:
     return v
 
 
-def resize_note(resized: dict) -> str:
-    """The note line for a frame aligned at a reduced resolution (the ``resized`` diagnostic)."""
-    (w, h), (w2, h2) = resized["from"], resized["to"]
-    return f"note: {w}x{h} frame processed at {w2}x{h2} (max_pixels {resized['max_pixels']})"
+def resize_note(resized: ResizeNote) -> str:
+    """The note line for a frame aligned at a reduced resolution (``AlignmentResult.resized``)."""
+    (w, h), (w2, h2) = resized.size, resized.to
+    return f"note: {w}x{h} frame processed at {w2}x{h2} (max_pixels {resized.max_pixels})"
 
 
-def summary_line(result) -> str:
+def summary_line(result: AlignmentResult) -> str:
     """The one-line summary ``sufleca align`` prints for a result."""
     t = result.timings_ms.get("total", 0.0)
     fit = "n/a" if result.fit_score is None or not np.isfinite(result.fit_score) else f"{result.fit_score:.2f}"
@@ -181,8 +200,10 @@ def summary_line(result) -> str:
     if unc is not None:
         line += (f"  std rot {np.max(unc.rotation_deg):.1f} deg, t {np.max(unc.translation_cm):.1f} cm, "
                  f"s {np.max(unc.scale_pct):.1f} %")
-    if result.ok and result.confident is False:
-        ver = result.diagnostics.get("verification") or {}
-        line += (f"  NOT CONFIDENT (the render explains {100 * ver.get('depth_agreement', 0):.0f}% of the observed "
-                 f"depth, {100 * ver.get('free_space', 0):.0f}% of it lies in free space)")
+    from ..verification import RenderOutcome  # only render-and-compare gives a verdict
+
+    ver = result.verification
+    if result.ok and result.confident is False and isinstance(ver, RenderOutcome):
+        line += (f"  NOT CONFIDENT (the render explains {100 * ver.score.depth_agreement:.0f}% of the observed "
+                 f"depth, {100 * ver.score.free_space:.0f}% of it lies in free space)")
     return line

@@ -13,7 +13,8 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from ..eval.benchmark import ON_STALE, VARIANTS, make_aligner_factory, run_benchmark
+from ..eval.benchmark import ON_STALE, make_aligner_factory, run_benchmark
+from ..eval.variants import VARIANTS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = FrameDataset(args.data)
     factory = make_aligner_factory(args.model, device=args.device,
                                    pool_cache=args.pool_cache or out / "pools", seed=args.seed)
-    summary = run_benchmark(dataset, out, args.variant, limit=args.limit, aligner_factory=factory,
+    summary = run_benchmark(dataset, out, variants=args.variant, limit=args.limit, aligner_factory=factory,
                             on_stale=args.on_stale, results_dir=args.results, progress=not args.no_progress,
                             model_label=args.model or "default", result_name=args.name)
     print(benchmark_report(summary))

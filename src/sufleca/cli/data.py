@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_make(args: argparse.Namespace) -> int:
-    from ..data.synthetic import SceneConfig, make_dataset
+    from ..data.make import make_dataset
+    from ..data.synthetic import SceneConfig
     from ..errors import InputError
     from ..io import check_writable_dir
 

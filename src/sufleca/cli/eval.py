@@ -3,9 +3,9 @@
 - ``sufleca eval scan2cad --annotations A.json --predictions P.csv [--center {none,scan2cad}]
   [--out DIR]``: scan-level matching of a benchmark CSV (each prediction against the GT of its scan
   and class, greedy by score, each GT once, rotation minimised over the GT CAD's symmetry).
-- ``sufleca eval scenes --annotations A.json --predictions P.jsonl [--ranking ...] [--out DIR]``: the
-  scene-level Vid2CAD protocol on per-frame predictions (pool in world coordinates, NMS, per-class
-  cap, greedy matching).
+- ``sufleca eval scenes --annotations A.json --predictions P.jsonl|P.csv [--ranking ...] [--out DIR]``:
+  the scene-level Vid2CAD protocol on per-frame predictions (pool in world coordinates, NMS, per-class
+  cap, greedy matching); P.csv is the CSV ``sufleca predict`` writes (poses in world coordinates).
 
 Both print a per-category table with the category and instance averages and, with ``--out``, write
 ``eval_<mode>.json`` (per-category and averaged accuracy, per-instance errors, the settings).
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(s, "CSV with scanId, objectCategory, alignedModelId, tx..tz, qw..qz, sx..sz "
                "[, detectionScore, fitScore, sym]", "detector")
     s.set_defaults(func=run)
-    v = sub.add_parser("scenes", help="scene-level Vid2CAD protocol on per-frame predictions (JSON lines)",
+    v = sub.add_parser("scenes", help="scene-level Vid2CAD protocol on per-frame predictions (JSON lines, or the CSV of sufleca predict)",
                        description="Pool per-frame predictions per scene, NMS, cap, greedy matching.")
     _common(v, "JSON lines of per-frame predictions with camera poses (see sufleca.eval.scan2cad), or the CSV "
                "of `sufleca predict` (world poses)", "mixed")

@@ -67,7 +67,7 @@ def run_build(args: argparse.Namespace) -> int:
     from ..io import check_writable_dir
     from ..models.registry import load_featurizer
     from ..render.mesh import UP_AXES
-    from ..retrieval import IndexConfig, TemplateConfig, build_index, discover_cads
+    from ..retrieval import FeaturizerSpec, IndexConfig, TemplateConfig, build_index, discover_cads
     from ..retrieval.head import retrieval_featurizer
 
     if args.up_axis not in UP_AXES:
@@ -82,9 +82,9 @@ def run_build(args: argparse.Namespace) -> int:
     model = retrieval_featurizer(load_featurizer(args.model, device=args.device), args.head)
     if args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
-    index = build_index(sources, model, tcfg, icfg, out=args.out, progress=not args.no_progress,
+    index = build_index(sources, model, tcfg, index_config=icfg, out=args.out, progress=not args.no_progress,
                         skip_invalid=args.skip_invalid, workers=args.workers, ray=args.ray,
-                        featurizer_spec=(args.model, args.head, args.device))
+                        featurizer_spec=FeaturizerSpec(args.model, args.head, args.device))
     cats = [c for c in index.categories if c is not None]
     print(f"indexed {index.n_cads} CADs ({index.n_templates} templates, {len(cats)} categories"
           f"{': ' + ', '.join(cats) if cats else ''}) in {index.meta['build_seconds']:.1f} s "
@@ -107,7 +107,7 @@ def run_train_head(args: argparse.Namespace) -> int:
     base = load_featurizer(args.model, device=args.device)
     if cfg.head.in_dim != base.dim:
         cfg = cfg.replace(head=cfg.head.replace(in_dim=int(base.dim)))
-    train, val = training_data(base, cfg, out, TemplateConfig(), IndexConfig(), not args.no_progress)
+    train, val = training_data(base, cfg, out, tcfg=TemplateConfig(), icfg=IndexConfig(), progress=not args.no_progress)
     head, history = train_head(train, val, cfg, not args.no_progress)
     meta = {"train_config": cfg.to_dict(), "history": history, "n_train_cads": len(train.cads),
             "n_val_cads": len(val.cads), "base_featurizer": type(base).__name__}

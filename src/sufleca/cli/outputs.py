@@ -24,17 +24,18 @@ def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
 write_json = write_json_atomic  # result.json / retrieval.json: strict JSON, NaN/inf as null
 
 
-def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, results: Sequence[AlignmentResult],
+def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, *, results: Sequence[AlignmentResult],
                             meshes: Sequence[Mesh], labels: Sequence[str], payload: dict[str, Any],
                             renderer=None) -> list[Path]:
     """Write ``result.json`` (``payload``), ``overlay.png``, ``image.png`` and ``scene.glb`` into ``out_dir``.
 
-    Only results with status "ok" are drawn. ``image.png`` is the input image (H,W,3) as given, and
-    ``result.json`` gets the intrinsics as ``camera`` when ``payload`` has none: ``sufleca view``
-    puts both on the camera frustum. The scene holds every instance's lifted points (coloured from
-    the image) and the aligned CADs; when there is nothing to show (no instance got as far as
-    lifted points) no ``scene.glb`` is written and an older one in ``out_dir`` is removed. Returns
-    the written paths.
+    results, meshes, labels: one per instance. Only results with status "ok" are drawn.
+    ``image.png`` is the input image (H,W,3) as given, and ``result.json`` gets the intrinsics as
+    ``camera`` when ``payload`` has none: ``sufleca view`` puts both on the camera frustum. The scene
+    holds the lifted points (``AlignmentResult.artifacts.X_cam``, camera frame, coloured from the
+    image) of every instance that aligned ("ok": a failed result carries no artifacts) and the
+    aligned CADs; when there is nothing to show (no instance aligned) no ``scene.glb`` is written
+    and an older one in ``out_dir`` is removed. Returns the written paths.
     """
     prepare_out_dir(out_dir)
     ok = [(m, r.T_cam_from_cad) for m, r in zip(meshes, results) if r.ok and r.T_cam_from_cad is not None]
@@ -45,7 +46,7 @@ def write_alignment_outputs(out_dir: Path, image: np.ndarray, camera: Camera, re
     save_png(paths[2], image)
     pts, cols = [], []
     for r in results:
-        X = r.diagnostics.get("X_cam")
+        X = None if r.artifacts is None else r.artifacts.X_cam
         if X is not None and len(X):
             pts.append(X)
             uv = np.round(X[:, :2] / X[:, 2:3] * [camera.fx, camera.fy] + [camera.cx, camera.cy]).astype(int)

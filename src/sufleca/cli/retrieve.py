@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from ..io import read_image, read_mask
     from ..models.registry import load_featurizer
     from ..retrieval import SearchConfig, describe_query, search
-    from ..retrieval.head import open_index
+    from ..retrieval.open import open_index
     from .outputs import prepare_out_dir, write_json
 
     if args.top < 1:
@@ -50,10 +50,10 @@ def run(args: argparse.Namespace) -> int:
     index, model = open_index(args.index, load_featurizer(args.model, device=args.device), args.head)
     cfg = SearchConfig() if args.coarse_k is None else SearchConfig(coarse_k=args.coarse_k)
     t0 = time.perf_counter()
-    query = describe_query(image, mask, index, model, cfg)
+    query = describe_query(image, mask, index, featurizer=model, config=cfg)
     t1 = time.perf_counter()
     timings: dict[str, float] = {}
-    hits = search(query, index, args.category, args.top, cfg, timings=timings)
+    hits = search(query, index, category=args.category, top=args.top, config=cfg, timings=timings)
     timings["featurize_ms"] = (t1 - t0) * 1e3
     timings["total_ms"] = (time.perf_counter() - t0) * 1e3
 

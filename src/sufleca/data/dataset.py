@@ -51,6 +51,7 @@ import numpy as np
 from PIL import Image
 
 from ..errors import InputError
+from ..io import read_json, write_bytes_atomic
 from ..render.mesh import Mesh
 from ..types import Camera, Observation, Transform9D
 
@@ -260,12 +261,6 @@ def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def json_bytes(obj: Any) -> bytes:
     """Deterministic JSON (sorted keys, indent 1, trailing newline)."""
     return (json.dumps(obj, sort_keys=True, indent=1, allow_nan=False) + "\n").encode()
@@ -277,7 +272,7 @@ def write_frame(root: str | os.PathLike, frame: Frame) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     png = io.BytesIO()
     Image.fromarray(frame.rgb, "RGB").save(png, format="PNG", compress_level=1)
-    _atomic_write(folder / "rgb.png", png.getvalue())
+    write_bytes_atomic(folder / "rgb.png", png.getvalue())
     arrays = {
         "depth_gt_mm_dx": encode_depth(frame.depth_gt),
         "masks": _index_dtype(frame.masks),
@@ -287,8 +282,8 @@ def write_frame(root: str | os.PathLike, frame: Frame) -> Path:
     depth_mm = encode_depth(frame.depth)
     if not np.array_equal(depth_mm, arrays["depth_gt_mm_dx"]):
         arrays["depth_mm_dx"] = depth_mm
-    _atomic_write(folder / "frame.npz", _npz_bytes(arrays))
-    _atomic_write(folder / "meta.json", json_bytes(frame.meta()))
+    write_bytes_atomic(folder / "frame.npz", _npz_bytes(arrays))
+    write_bytes_atomic(folder / "meta.json", json_bytes(frame.meta()))
     return folder
 
 
@@ -301,24 +296,15 @@ def write_info(root: str | os.PathLike, info: Mapping[str, Any]) -> Path:
     out.setdefault("format_version", FORMAT_VERSION)
     path = Path(root) / "dataset.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, json_bytes(out))
+    write_bytes_atomic(path, json_bytes(out))
     return path
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: unreadable JSON ({type(exc).__name__}: {exc})".splitlines()[0]) from None
 
 
 def read_frame(folder: str | os.PathLike) -> Frame:
     """Read one frame folder written by :func:`write_frame`; InputError naming the file if broken."""
     folder = Path(folder)
     meta_path = folder / "meta.json"
-    meta = _read_json(meta_path)
+    meta = read_json(meta_path)
     try:
         camera = Camera(**meta["camera"])
         T_world_from_cam = _transform_from_dict(meta["T_world_from_cam"], f"{meta_path}: T_world_from_cam")
@@ -370,7 +356,7 @@ class FrameDataset(Sequence[Frame]):
         self.root = Path(root)
         if not self.root.is_dir():
             raise InputError(f"dataset: {self.root} is not a folder")
-        info = _read_json(self.root / "dataset.json")
+        info = read_json(self.root / "dataset.json")
         if not isinstance(info, dict) or info.get("format") != FORMAT:
             raise InputError(f"{self.root / 'dataset.json'}: not a {FORMAT} header")
         if int(info.get("format_version", -1)) > FORMAT_VERSION:

@@ -50,7 +50,7 @@ def points_from_noc(noc: np.ndarray, mesh: Mesh) -> np.ndarray:
     return (np.asarray(noc, dtype=np.float64) - 0.5) * ell + c
 
 
-def derive_noc(depth: np.ndarray, mask: np.ndarray, camera: Camera, T_cam_from_cad: Transform9D,
+def derive_noc(depth: np.ndarray, mask: np.ndarray, camera: Camera, *, T_cam_from_cad: Transform9D,
                mesh: Mesh) -> np.ndarray:
     """NOCs of the observed surface: lift ``depth`` (H,W) metres inside ``mask`` (H,W) bool through
     ``camera``, map ``X_cam -> X_cad = diag(1/s) R^T (X_cam - t)``, normalise by ``mesh``'s box.
@@ -65,11 +65,11 @@ def derive_noc(depth: np.ndarray, mask: np.ndarray, camera: Camera, T_cam_from_c
     valid = mask & np.isfinite(depth) & (depth > 0)
     v, u = np.nonzero(valid)
     out = np.full((H, W, 3), np.nan, dtype=np.float32)
-    out[v, u] = derive_noc_at(u, v, depth[v, u], camera, T_cam_from_cad, mesh)
+    out[v, u] = derive_noc_at(u, v, depth[v, u], camera=camera, T_cam_from_cad=T_cam_from_cad, mesh=mesh)
     return out
 
 
-def derive_noc_at(u: np.ndarray, v: np.ndarray, z: np.ndarray, camera: Camera, T_cam_from_cad: Transform9D,
+def derive_noc_at(u: np.ndarray, v: np.ndarray, z: np.ndarray, *, camera: Camera, T_cam_from_cad: Transform9D,
                   mesh: Mesh) -> np.ndarray:
     """:func:`derive_noc` for a list of pixels (N,), (N,) with depths z (N,) > 0 -> NOCs (N,3) float32."""
     X_cam = lift_pixels(u, v, z, camera)
@@ -86,7 +86,7 @@ class NocVerification:
     n_pixels: int
 
 
-def verify_noc(noc_derived: np.ndarray, noc_rendered: np.ndarray, mask: np.ndarray,
+def verify_noc(noc_derived: np.ndarray, noc_rendered: np.ndarray, mask: np.ndarray, *,
                max_mean_error: float = MAX_MEAN_NOC_ERROR, min_pixels: int = 1) -> NocVerification:
     """Compare derived and rendered NOCs (H,W,3) over the pixels of ``mask`` (H,W) where both are
     finite; accept when their mean Euclidean distance is at most ``max_mean_error``. Fewer than

@@ -8,7 +8,7 @@ of the default model's curriculum; the room crops are the other half.
 Each sample: a procedural object of a random category (shape seeds from the split's range,
 ``synthetic.SPLITS``), random per-axis scale, seen from a random azimuth (uniform), polar angle
 and distance, with random roll, light and ambient, over a random cluttered background
-(``synthetic._random_background``) and sometimes partly hidden by random occluder rectangles
+(``synthetic.random_background``) and sometimes partly hidden by random occluder rectangles
 (their pixels are unannotated). The render is cut like the training crops of room frames
 (``train.crop_frame_object``): the square mask box with margin, grown by ``context``.
 """
@@ -22,14 +22,21 @@ from typing import Any
 
 import numpy as np
 
-from ..config import ConfigBase, _check
+from ..config import ConfigBase
+from ..errors import ConfigError
 from ..geometry.transforms import rotation_about_axis
 from ..render.views import look_at, view_direction
 from ..types import Camera, Transform9D
+from .appearance import hsv_rgb
 from .dataset import CATEGORIES
 from .noc import noc_from_points
 from .procedural import make_object
-from .synthetic import SPLITS, _hsv_rgb, _random_background
+from .synthetic import SPLITS, random_background
+
+
+def _require(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
+    if not cond:
+        raise ConfigError(f"{cls}.{field}={value!r}: {what}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,20 +66,20 @@ class ObjectRenderConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.size >= 32, n, "size", self.size, "must be >= 32")
+        _require(self.size >= 32, n, "size", self.size, "must be >= 32")
         for name in ("polar_deg", "distance", "fov_deg", "scale_jitter", "ambient"):
             lo, hi = getattr(self, name)
-            _check(lo <= hi, n, name, (lo, hi), "needs min <= max")
-        _check(0 < self.polar_deg[0] and self.polar_deg[1] < 180, n, "polar_deg", self.polar_deg,
+            _require(lo <= hi, n, name, (lo, hi), "needs min <= max")
+        _require(0 < self.polar_deg[0] and self.polar_deg[1] < 180, n, "polar_deg", self.polar_deg,
                "must lie in (0, 180)")
-        _check(self.distance[0] > 0.5, n, "distance", self.distance, "must be > 0.5 extents")
-        _check(self.shapes_per_category is None or self.shapes_per_category >= 1, n, "shapes_per_category",
+        _require(self.distance[0] > 0.5, n, "distance", self.distance, "must be > 0.5 extents")
+        _require(self.shapes_per_category is None or self.shapes_per_category >= 1, n, "shapes_per_category",
                self.shapes_per_category, "must be >= 1 or None")
-        _check(0 <= self.occluder_probability <= 1, n, "occluder_probability", self.occluder_probability,
+        _require(0 <= self.occluder_probability <= 1, n, "occluder_probability", self.occluder_probability,
                "must be in [0, 1]")
 
 
-def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
+def sample_object_render(renderer: Any, rng: np.random.Generator, split: str, *,
                          cfg: ObjectRenderConfig, shape: tuple[str, int] | None = None) -> types.SimpleNamespace:
     """One annotated render, as a frame-like namespace for ``train.crop_frame_object``.
 
@@ -114,7 +121,7 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
         t = roll @ T_cam_from_scaled.t + np.r_[rng.uniform(-0.15, 0.15, 2) * ell, 0.0]
         T_cam_from_cad = Transform9D(R, t, scale)
         light = np.r_[rng.uniform(-0.6, 0.6, 2), 1.0]
-        out = renderer.render(camera, [(mesh, T_cam_from_cad)], background=_random_background(rng, S, S),
+        out = renderer.render(camera, [(mesh, T_cam_from_cad)], background=random_background(rng, S, S),
                               near=0.02, far=100.0, light_dir_cam=light / np.linalg.norm(light),
                               ambient=float(rng.uniform(*cfg.ambient)))
         mask = out.instance == 1
@@ -131,7 +138,7 @@ def sample_object_render(renderer: Any, rng: np.random.Generator, split: str,
             h = int(rng.integers(S // 12, S // 3))
             cx, cy = int(rng.choice(xs)), int(rng.choice(ys))
             x0, y0 = max(0, cx - w // 2), max(0, cy - h // 2)
-            rgb[y0:y0 + h, x0:x0 + w] = _hsv_rgb(rng.uniform(), rng.uniform(0, 1), rng.uniform(0.05, 1)).astype(np.uint8)
+            rgb[y0:y0 + h, x0:x0 + w] = hsv_rgb(rng.uniform(), rng.uniform(0, 1), rng.uniform(0.05, 1)).astype(np.uint8)
             noc[y0:y0 + h, x0:x0 + w] = np.nan
             depth[y0:y0 + h, x0:x0 + w] = 0.0  # the occluder's own depth is unknown: a hole
     visible = mask & np.isfinite(noc).all(-1)

@@ -32,8 +32,9 @@ import numpy as np
 from PIL import Image
 
 from ..errors import InputError
+from ..io import read_json
 from ..types import Camera, Transform9D
-from .dataset import CATID_TO_CLASS, CLASS_TO_CATID, _read_json
+from .dataset import CATID_TO_CLASS, CLASS_TO_CATID
 
 DEPTH_FOLDERS = {"true": "true_depth", "finetuned": "finetuned_depth"}
 
@@ -116,7 +117,7 @@ class ScanNet25k:
         self.depth_folder = DEPTH_FOLDERS[depth]
         self.cad_root = Path(cad_root) if cad_root is not None else self.root / "cads"
         per_frame_path = self.root / "Dataset" / "roca_per_frame.json"
-        data = _read_json(per_frame_path)
+        data = read_json(per_frame_path)
         if not isinstance(data, dict):
             raise InputError(f"{per_frame_path}: expected an object keyed by '<scene>/color/<frame>.jpg'")
         frames = []
@@ -130,7 +131,7 @@ class ScanNet25k:
         self.scene_list: Path | None = None
         listed = self.root / "Dataset" / "scan2cad_val_scenes.json"
         if val_scenes and listed.is_file():  # the authors keep only the frames of these scenes
-            keep = _read_json(listed)
+            keep = read_json(listed)
             if not isinstance(keep, dict):
                 raise InputError(f"{listed}: expected an object keyed by scene")
             frames = [f for f in frames if f.scene in keep]

@@ -14,7 +14,7 @@ point at the centre), 1.2-1.7 m high, looking slightly down at the objects, whic
 - :func:`make_counterpart` (scene, seed): the same objects at the same poses over random
   backgrounds with new colours/textures, occasionally an object swapped for a similar instance of
   its category (docs/method.md, Feature model "synthetic counterparts");
-- :func:`make_dataset`: the whole ``sufleca data make`` job (splits, workers, files on disk).
+- the whole ``sufleca data make`` job (splits, workers, files on disk) is :mod:`sufleca.data.make`.
 """
 
 from __future__ import annotations
@@ -22,9 +22,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,16 +32,15 @@ import numpy as np
 from ..config import ConfigBase
 from ..errors import ConfigError, InputError
 from ..geometry.transforms import compose, inverse, rotation_about_axis
-from ..render.mesh import Mesh, load_mesh, save_mesh
+from ..render.mesh import Mesh, load_mesh
 from ..render.renderer import Renderer
 from ..render.views import look_at
 from ..types import Camera, Transform9D
 from . import degrade as dg
-from .dataset import CATEGORIES, Frame, ObjectAnnotation, write_frame, write_info
-from .noc import derive_noc_at, keep_frame, noc_from_points, verify_noc_values
-from .procedural import SYM_NONE, SYM_UP_2, SYM_UP_4, make_object, mesh_id, pattern
-
-GENERATOR_VERSION = "1"
+from .appearance import hsv_rgb, pattern
+from .dataset import CATEGORIES, Frame, ObjectAnnotation
+from .noc import derive_noc_at, noc_from_points, verify_noc_values
+from .procedural import SYM_NONE, SYM_UP_2, SYM_UP_4, make_object, mesh_id
 
 # Procedural shape seeds per split (disjoint; "test" and "real-assets" use the held-out range).
 SPLITS: dict[str, tuple[int, int]] = {
@@ -242,12 +240,6 @@ def _yaw_pose(bounds: np.ndarray, yaw: float, scale: np.ndarray, xz: np.ndarray,
 # Room
 # ----------------------------------------------------------------------------------------------
 
-def _hsv_rgb(h: float, s: float, v: float) -> np.ndarray:
-    import colorsys
-
-    return np.array(colorsys.hsv_to_rgb(h % 1.0, s, v)) * 255
-
-
 def _planks(rng: np.random.Generator, size: int, base: np.ndarray) -> np.ndarray:
     n = int(rng.integers(4, 9))
     rows = np.arange(size) * n // size
@@ -263,22 +255,22 @@ def _surface_texture(kind: str, rng: np.random.Generator, size: int = 256) -> np
     if kind == "floor":
         style = ("planks", "tiles", "carpet")[int(rng.integers(3))]
         if style == "planks":
-            img = _planks(rng, size, _hsv_rgb(rng.uniform(0.05, 0.11), rng.uniform(0.3, 0.7), rng.uniform(0.3, 0.8)))
+            img = _planks(rng, size, hsv_rgb(rng.uniform(0.05, 0.11), rng.uniform(0.3, 0.7), rng.uniform(0.3, 0.8)))
         elif style == "tiles":
-            base = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0, 0.3), rng.uniform(0.45, 0.95))
+            base = hsv_rgb(rng.uniform(0, 1), rng.uniform(0, 0.3), rng.uniform(0.45, 0.95))
             img = base * pattern("checker" if rng.uniform() < 0.4 else "noise", rng, size)[..., None]
             n = int(rng.integers(2, 6))
             grid = (np.arange(size) * n % size) < 3
             img[grid] *= 0.7
             img[:, grid] *= 0.7
         else:
-            base = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0.1, 0.5), rng.uniform(0.25, 0.7))
+            base = hsv_rgb(rng.uniform(0, 1), rng.uniform(0.1, 0.5), rng.uniform(0.25, 0.7))
             img = base * pattern("fabric", rng, size)[..., None]
     elif kind == "wall":
-        base = _hsv_rgb(rng.uniform(0, 1), rng.uniform(0, 0.35), rng.uniform(0.55, 0.95))
+        base = hsv_rgb(rng.uniform(0, 1), rng.uniform(0, 0.35), rng.uniform(0.55, 0.95))
         img = base * pattern(("plain", "noise", "stripes")[int(rng.integers(3))], rng, size)[..., None]
     else:  # ceiling
-        img = _hsv_rgb(0, 0, rng.uniform(0.8, 0.97)) * pattern("plain", rng, size)[..., None]
+        img = hsv_rgb(0, 0, rng.uniform(0.8, 0.97)) * pattern("plain", rng, size)[..., None]
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -298,10 +290,12 @@ class RoomSpec:
 
     def meshes(self) -> list[Mesh]:
         """Build the floor, walls and ceiling (deterministic in ``seed``)."""
-        return make_room(np.random.default_rng(list(self.seed)), self.size_x, self.size_z, self.height, self.floor)
+        return make_room(np.random.default_rng(list(self.seed)), self.size_x, self.size_z, height=self.height,
+                         floor=self.floor)
 
 
-def make_room(rng: np.random.Generator, size_x: float, size_z: float, height: float, floor: float = 0.0) -> list[Mesh]:
+def make_room(rng: np.random.Generator, size_x: float, size_z: float, *, height: float,
+              floor: float = 0.0) -> list[Mesh]:
     """Floor, four walls and a ceiling (world frame), textured, uv repeating every ~1 m."""
     hx, hz = size_x / 2, size_z / 2
     y0, y1 = floor, floor + height
@@ -326,7 +320,8 @@ def make_room(rng: np.random.Generator, size_x: float, size_z: float, height: fl
 # Scenes
 # ----------------------------------------------------------------------------------------------
 
-def _rng_from(seed: int | Sequence[int] | np.random.SeedSequence) -> np.random.Generator:
+def rng_from(seed: int | Sequence[int] | np.random.SeedSequence) -> np.random.Generator:
+    """A generator of the seed: an int, a sequence of ints (one ``SeedSequence``) or a ``SeedSequence``."""
     if isinstance(seed, np.random.SeedSequence):
         return np.random.default_rng(seed)
     return np.random.default_rng(np.random.SeedSequence(seed if not isinstance(seed, int) else [seed]))
@@ -394,7 +389,7 @@ def sample_view(objects: Sequence[SceneObject], room_xz: tuple[float, float], cf
     return None
 
 
-def make_scene(seed: int | Sequence[int] | np.random.SeedSequence, cfg: SceneConfig | None = None,
+def make_scene(seed: int | Sequence[int] | np.random.SeedSequence, cfg: SceneConfig | None = None, *,
                scene_id: str = "scene", assets: dict[str, Mesh] | None = None,
                n_assets: tuple[int, int] = (1, 3)) -> Scene:
     """A room with 1-6 objects on its floor and ``cfg.n_views`` cameras; deterministic in ``seed``.
@@ -404,7 +399,7 @@ def make_scene(seed: int | Sequence[int] | np.random.SeedSequence, cfg: SceneCon
     satisfying the camera constraints is found (try another seed).
     """
     cfg = cfg or SceneConfig()
-    rng = _rng_from(seed)
+    rng = rng_from(seed)
     room_x, room_z = rng.uniform(*cfg.room_size, size=2)
     room_h = rng.uniform(*cfg.room_height)
     room = RoomSpec(float(room_x), float(room_z), float(room_h), float(cfg.floor_height),
@@ -459,10 +454,10 @@ def make_scene(seed: int | Sequence[int] | np.random.SeedSequence, cfg: SceneCon
     return Scene(scene_id, objects, room, views, cfg.camera, cfg)
 
 
-def _random_background(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
+def random_background(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
     """(H,W,3) uint8: a colour gradient with blotches and random rectangles."""
-    c0 = _hsv_rgb(rng.uniform(), rng.uniform(0, 0.8), rng.uniform(0.1, 1.0))
-    c1 = _hsv_rgb(rng.uniform(), rng.uniform(0, 0.8), rng.uniform(0.1, 1.0))
+    c0 = hsv_rgb(rng.uniform(), rng.uniform(0, 0.8), rng.uniform(0.1, 1.0))
+    c1 = hsv_rgb(rng.uniform(), rng.uniform(0, 0.8), rng.uniform(0.1, 1.0))
     ang = rng.uniform(0, 2 * math.pi)
     yy, xx = np.mgrid[0:H, 0:W]
     t = (xx * math.cos(ang) + yy * math.sin(ang))
@@ -473,11 +468,11 @@ def _random_background(rng: np.random.Generator, W: int, H: int) -> np.ndarray:
     for _ in range(int(rng.integers(0, 12))):
         x0, y0 = int(rng.integers(0, W)), int(rng.integers(0, H))
         w, h = int(rng.integers(10, W // 3)), int(rng.integers(10, H // 3))
-        img[y0:y0 + h, x0:x0 + w] = _hsv_rgb(rng.uniform(), rng.uniform(0, 1), rng.uniform(0, 1))
+        img[y0:y0 + h, x0:x0 + w] = hsv_rgb(rng.uniform(), rng.uniform(0, 1), rng.uniform(0, 1))
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def make_counterpart(scene: Scene, seed: int | Sequence[int], swap_probability: float = 0.2,
+def make_counterpart(scene: Scene, seed: int | Sequence[int], *, swap_probability: float = 0.2,
                      textured_probability: float = 0.5, n_candidates: int = 8) -> Scene:
     """The synthetic counterpart of ``scene`` (docs/method.md, Feature model): the same views and object poses, no room
     but a random background per view, procedural objects re-coloured (new appearance seed, textured
@@ -486,7 +481,7 @@ def make_counterpart(scene: Scene, seed: int | Sequence[int], swap_probability: 
     (same rotation, the bottom centre at the same place, per-axis scale rescaled by the extents)."""
     if not 0 <= swap_probability <= 1 or not 0 <= textured_probability <= 1:
         raise InputError("make_counterpart: probabilities must lie in [0, 1]")
-    rng = _rng_from(seed)
+    rng = rng_from(seed)
     cfg = scene.config
     objects = []
     for o in scene.objects:
@@ -520,7 +515,7 @@ def make_counterpart(scene: Scene, seed: int | Sequence[int], swap_probability: 
         else:
             objects.append(o)
     W, H = scene.camera.width, scene.camera.height
-    backgrounds = [_random_background(rng, W, H) for _ in scene.views]
+    backgrounds = [random_background(rng, W, H) for _ in scene.views]
     return Scene(scene.scene_id + "-cp", objects, None, list(scene.views), scene.camera, cfg, backgrounds,
                  counterpart_of=scene.scene_id, _room_xz=scene.room_xz)
 
@@ -531,7 +526,7 @@ def assign_inexact_cads(scene: Scene, cfg: dg.InexactCadConfig, seed: int | Sequ
     and pose are unchanged."""
     if cfg.probability <= 0:
         return scene
-    rng = _rng_from(seed)
+    rng = rng_from(seed)
     objects = []
     for o in scene.objects:
         true_seed = int(o.params.get("seed", -1))
@@ -553,7 +548,7 @@ def _pixel_counts(instance: np.ndarray, n: int) -> np.ndarray:
     return np.bincount(instance.ravel(), minlength=n + 1)[: n + 1]
 
 
-def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0,
+def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0, *,
                  degrade: dg.DegradeConfig | None = None, seed: int | Sequence[int] = 0,
                  frame_id: str | None = None, visibility_renderer: Renderer | None = None,
                  background: np.ndarray | None = None) -> Frame:
@@ -571,7 +566,6 @@ def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0,
     frame (:func:`~sufleca.data.noc.keep_frame`).
     """
     cfg = scene.config
-    degrade = degrade or dg.DegradeConfig()
     view_index = 0
     if not isinstance(view, View):
         view_index = int(view)
@@ -594,23 +588,42 @@ def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0,
     depth_gt = out.depth.astype(np.float32)
     counts = _pixel_counts(render_index, k)
     annotated = [i for i in range(k) if counts[i + 1] >= cfg.min_object_pixels]
+    fractions = _visible_fractions(scene, renderer, visibility_renderer, items[:k], annotated, counts)
+    noc, objects = _annotate(scene, out, render_index, depth_gt, poses, annotated, fractions)
+    depth, masks = _inputs(depth_gt, instance_gt, objects, degrade or dg.DegradeConfig(), seed)
+    return Frame(frame_id=frame_id or f"{scene.scene_id}-{view_index:02d}", rgb=out.rgb, depth=depth,
+                 depth_gt=depth_gt, masks=masks, instance_gt=instance_gt, noc=noc, camera=cam,
+                 objects=objects, T_world_from_cam=view.T_world_from_cam, scene_id=scene.scene_id)
 
-    # visible fraction: visible pixels / pixels of the object rendered alone
-    fractions = {}
-    if annotated:
-        vr = visibility_renderer
-        vcam = cam if vr is None else cam.resized(vr.width, vr.height)
-        vr = vr or renderer
-        obj_items = items[:k]
-        if vr is renderer:
-            vis_counts = counts
-        else:
-            vis = vr.render(vcam, obj_items, near=cfg.near, far=cfg.far)
-            vis_counts = _pixel_counts(vis.instance, k)
-        for i in annotated:
-            alone = int((vr.render(vcam, [obj_items[i]], near=cfg.near, far=cfg.far).instance > 0).sum())
-            fractions[i] = 1.0 if alone == 0 else min(1.0, vis_counts[i + 1] / alone)
 
+def _visible_fractions(scene: Scene, renderer: Renderer, visibility_renderer: Renderer | None,
+                       obj_items: list, annotated: list[int], counts: np.ndarray) -> dict[int, float]:
+    """Per annotated object (index into ``scene.objects``): visible pixels / pixels of the object
+    rendered alone (at the visibility renderer's size when given)."""
+    fractions: dict[int, float] = {}
+    if not annotated:
+        return fractions
+    cfg, cam = scene.config, scene.camera
+    vr = visibility_renderer
+    vcam = cam if vr is None else cam.resized(vr.width, vr.height)
+    vr = vr or renderer
+    k = len(scene.objects)
+    if vr is renderer:
+        vis_counts = counts
+    else:
+        vis = vr.render(vcam, obj_items, near=cfg.near, far=cfg.far)
+        vis_counts = _pixel_counts(vis.instance, k)
+    for i in annotated:
+        alone = int((vr.render(vcam, [obj_items[i]], near=cfg.near, far=cfg.far).instance > 0).sum())
+        fractions[i] = 1.0 if alone == 0 else min(1.0, vis_counts[i + 1] / alone)
+    return fractions
+
+
+def _annotate(scene: Scene, out: Any, render_index: np.ndarray, depth_gt: np.ndarray, poses: list[Transform9D],
+              annotated: list[int], fractions: dict[int, float]) -> tuple[np.ndarray, list[ObjectAnnotation]]:
+    """The frame's NOC map (H,W,3) float32 (NaN where unannotated or not verified) and the
+    annotations of the annotated objects."""
+    cam = scene.camera
     noc = np.full(depth_gt.shape + (3,), np.nan, dtype=np.float32)
     noc_flat = noc.reshape(-1, 3)
     flat_index = render_index.ravel()
@@ -623,28 +636,31 @@ def render_frame(scene: Scene, renderer: Renderer, view: int | View = 0,
         idx = idx[depth_flat[idx] > 0]
         v, u = np.divmod(idx, cam.width)
         rendered = noc_from_points(points_flat[idx], o.mesh)
-        derived = derive_noc_at(u, v, depth_flat[idx], cam, poses[i], o.mesh)
+        derived = derive_noc_at(u, v, depth_flat[idx], camera=cam, T_cam_from_cad=poses[i], mesh=o.mesh)
         if verify_noc_values(derived, rendered).accepted:
             noc_flat[idx] = derived
         gt_file = mesh_relpath(o.mesh_id, o.mesh)
         cad_file = gt_file if o.cad_mesh is None else mesh_relpath(o.cad_mesh_id, o.cad_mesh)
         objects.append(ObjectAnnotation(o.instance_id, o.category, o.symmetry, poses[i], cad_file, gt_file,
                                         o.mesh_id, round(float(fractions[i]), 4)))
+    return noc, objects
+
+
+def _inputs(depth_gt: np.ndarray, instance_gt: np.ndarray, objects: list[ObjectAnnotation],
+            degrade: dg.DegradeConfig, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The input depth and masks: degraded per ``degrade`` (seeded by ``seed``) or copies of the GT;
+    instances too small to annotate are not offered as inputs either."""
     ss = np.random.SeedSequence(seed if not isinstance(seed, int) else [seed])
     depth_seed, mask_seed = ss.spawn(2)
     depth = dg.degrade_depth(depth_gt, degrade.depth, depth_seed) if degrade.depth_enabled else depth_gt.copy()
     masks = (dg.degrade_masks(instance_gt, depth_gt, degrade.masks, mask_seed) if degrade.masks_enabled
              else instance_gt.copy())
     annotated_ids = np.array([0] + [o.instance_id for o in objects])
-    # instances too small to annotate are not offered as inputs either
-    masks = np.where(np.isin(masks, annotated_ids), masks, 0).astype(np.int32)
-    return Frame(frame_id=frame_id or f"{scene.scene_id}-{view_index:02d}", rgb=out.rgb, depth=depth,
-                 depth_gt=depth_gt, masks=masks, instance_gt=instance_gt, noc=noc, camera=cam,
-                 objects=objects, T_world_from_cam=view.T_world_from_cam, scene_id=scene.scene_id)
+    return depth, np.where(np.isin(masks, annotated_ids), masks, 0).astype(np.int32)
 
 
 # ----------------------------------------------------------------------------------------------
-# The dataset job (``sufleca data make``)
+# Real assets (the real-assets split of ``data.make``)
 # ----------------------------------------------------------------------------------------------
 
 def load_real_assets(folder: str | os.PathLike) -> dict[str, Mesh]:
@@ -657,223 +673,3 @@ def load_real_assets(folder: str | os.PathLike) -> dict[str, Mesh]:
     if missing:
         raise InputError(f"real assets: {str(root)!r} lacks {', '.join(missing)}")
     return {f: load_mesh(root / f, up_axis="+y", name=real_asset_id(f)) for f in sorted(REAL_ASSETS)}
-
-
-@dataclasses.dataclass(frozen=True)
-class _Job:
-    scene_index: int
-    n_frames: int
-
-
-class _FrameMaker:
-    """Renders the frames of one scene index and writes them (and their meshes) under ``out``."""
-
-    MAX_SCENE_ATTEMPTS = 20
-    MAX_VIEW_RETRIES = 5
-
-    def __init__(self, out: str, split: str, seed: int, degrade: dg.DegradeConfig, scene_cfg: SceneConfig,
-                 counterpart_probability: float, assets_dir: str | None) -> None:
-        self.out = Path(out)
-        self.split = split
-        self.split_index = tuple(SPLITS).index(split)
-        self.seed = int(seed)
-        self.degrade = degrade
-        self.cfg = scene_cfg
-        self.counterpart_probability = float(counterpart_probability)
-        self.assets = load_real_assets(assets_dir) if split == "real-assets" else None
-        W, H = scene_cfg.image_size
-        self.renderer = Renderer(W, H)
-        f = scene_cfg.visibility_downscale
-        self.vis_renderer = Renderer(max(W // f, 1), max(H // f, 1)) if f > 1 else None
-        self._saved: set[str] = set()
-
-    def _save(self, relpath: str, mesh: Mesh) -> None:
-        if relpath in self._saved:
-            return
-        path = self.out / relpath
-        if not path.exists():
-            save_mesh(mesh, path)
-        self._saved.add(relpath)
-
-    def __call__(self, job: _Job) -> list[dict[str, Any]]:
-        j = job.scene_index
-        base = [self.seed, self.split_index, j]
-        for attempt in range(self.MAX_SCENE_ATTEMPTS):
-            key = base + [attempt]
-            scene_id = f"{self.split}-{j:06d}"
-            try:
-                scene = make_scene(np.random.SeedSequence(key + [0]), self.cfg, scene_id=scene_id, assets=self.assets)
-            except InputError:
-                continue
-            scene = assign_inexact_cads(scene, self.degrade.inexact_cad, key + [1])
-            counterpart = None
-            view_rng = _rng_from(np.random.SeedSequence(key + [2]))
-            frames: list[Frame] = []
-            for v in range(job.n_frames):
-                frame = None
-                for retry in range(self.MAX_VIEW_RETRIES + 1):
-                    if v < len(scene.views) and retry == 0:
-                        view = scene.views[v]
-                    else:
-                        view = sample_view(scene.objects, scene.room_xz, self.cfg, view_rng)
-                        if view is None:
-                            break
-                    use_cp = view_rng.uniform() < self.counterpart_probability
-                    if use_cp and counterpart is None:
-                        counterpart = make_counterpart(scene, key + [3])
-                    src = counterpart if use_cp else scene
-                    bg = src.backgrounds[min(v, len(src.backgrounds) - 1)] if src.backgrounds else None
-                    cand = render_frame(src, self.renderer, view, self.degrade, key + [4, v, retry],
-                                        frame_id=f"{j:06d}-{v:02d}", visibility_renderer=self.vis_renderer,
-                                        background=bg)
-                    shows_asset = self.assets is None or any(a.mesh_id.startswith("real-") for a in cand.objects)
-                    if keep_frame(cand.noc) and shows_asset:
-                        frame = cand
-                        break
-                if frame is None:
-                    break
-                frames.append(frame)
-            if len(frames) < job.n_frames:
-                continue
-            summaries = []
-            src_objects = {o.instance_id: o for o in scene.objects}
-            cp_objects = {o.instance_id: o for o in counterpart.objects} if counterpart else {}
-            for frame in frames:
-                for a in frame.objects:
-                    for o in (src_objects.get(a.instance_id), cp_objects.get(a.instance_id)):
-                        if o is None:
-                            continue
-                        if mesh_relpath(o.mesh_id, o.mesh) == a.gt_mesh_file:
-                            self._save(a.gt_mesh_file, o.mesh)
-                        if o.cad_mesh is not None and mesh_relpath(o.cad_mesh_id, o.cad_mesh) == a.mesh_file:
-                            self._save(a.mesh_file, o.cad_mesh)
-                write_frame(self.out, frame)
-                summaries.append({"frame_id": frame.frame_id, "scene_id": scene_id,
-                                  "objects": [(a.category, a.mesh_id, a.symmetry, a.inexact_cad) for a in frame.objects],
-                                  "annotated_fraction": float(np.all(np.isfinite(frame.noc), -1).mean())})
-            return summaries
-        raise InputError(f"scene {j}: no valid scene after {self.MAX_SCENE_ATTEMPTS} attempts "
-                         f"(check the SceneConfig constraints)")
-
-
-_WORKER: _FrameMaker | None = None
-
-
-def _init_worker(*args: Any) -> None:
-    global _WORKER
-    from ..parallel import watch_parent
-
-    watch_parent()  # a killed `data make` leaves no worker behind
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = _FrameMaker(*args)
-
-
-def _run_job(job: _Job) -> list[dict[str, Any]]:
-    assert _WORKER is not None
-    return _WORKER(job)
-
-
-def make_dataset(out: str | os.PathLike, split: str, n: int, seed: int = 0, degrade: str = "none",
-                 inexact_cad: float = 0.0, workers: int = 1, scene_config: SceneConfig | None = None,
-                 counterpart_probability: float = 0.0, assets_dir: str | os.PathLike | None = None,
-                 progress: bool | Callable[[int], None] = True) -> dict[str, Any]:
-    """Generate ``n`` frames of ``split`` into the empty or new folder ``out`` (format in
-    :mod:`sufleca.data.dataset`); returns the dataset.json header.
-
-    split: "train", "val", "test" (disjoint procedural shape seeds, test held out) or "real-assets"
-    (held-out seeds plus 1-3 real Poly Haven meshes per scene from ``assets_dir``; every frame shows
-    at least one of them). Scenes give
-    ``scene_config.n_views`` frames each; a frame with under 2.5% annotated pixels is re-drawn from
-    another camera. degrade: "none", "mono" or "full" (``DegradeConfig.preset``); inexact_cad:
-    probability of an inexact CAD per instance; counterpart_probability: chance that a frame shows
-    the scene's synthetic counterpart instead of the room. Output depends only on the arguments
-    (not on ``workers``).
-    """
-    if split not in SPLITS:
-        raise InputError(f"split {split!r} not in {tuple(SPLITS)}")
-    if int(n) != n or n < 1:
-        raise InputError(f"n must be a positive integer, got {n!r}")
-    if int(workers) != workers or workers < 1:
-        raise InputError(f"workers must be a positive integer, got {workers!r}")
-    if int(seed) != seed or seed < 0:
-        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
-    if not 0 <= counterpart_probability <= 1:
-        raise InputError(f"counterpart probability must lie in [0, 1], got {counterpart_probability}")
-    try:
-        deg = dg.DegradeConfig.preset(degrade, inexact_cad)
-    except ConfigError as exc:
-        raise InputError(str(exc)) from None
-    base_cfg = scene_config or SceneConfig()
-    cfg = base_cfg.replace(seed_range=SPLITS[split])
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"output folder {str(out)!r} exists and is not empty")
-    if split == "real-assets":
-        if assets_dir is None:
-            raise InputError("the real-assets split needs the folder of the Poly Haven meshes (assets_dir)")
-        load_real_assets(assets_dir)  # fail early, in this process
-    (out / "meshes").mkdir(parents=True, exist_ok=True)
-    (out / "frames").mkdir(exist_ok=True)
-    nv = cfg.n_views
-    n_scenes = -(-int(n) // nv)
-    jobs = [_Job(j, min(nv, int(n) - j * nv)) for j in range(n_scenes)]
-    args = (str(out), split, int(seed), deg, cfg, float(counterpart_probability),
-            None if assets_dir is None else str(assets_dir))
-    bar = None
-    if progress is True:
-        from tqdm import tqdm
-
-        bar = tqdm(total=int(n), desc=f"data make {split}", unit="frame")
-        tick = bar.update
-    elif callable(progress):
-        tick = progress
-    else:
-        def tick(_k: int) -> None:
-            return None
-    results: list[list[dict[str, Any]]] = []
-    try:
-        if workers == 1:
-            maker = _FrameMaker(*args)
-            for job in jobs:
-                results.append(maker(job))
-                tick(len(results[-1]))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(int(workers), initializer=_init_worker, initargs=args) as pool:
-                for res in pool.imap(_run_job, jobs):
-                    results.append(res)
-                    tick(len(res))
-    finally:
-        if bar is not None:
-            bar.close()
-    frames = [f for r in results for f in r]
-    per_category = {c: 0 for c in CATEGORIES}
-    per_symmetry: dict[str, int] = {}
-    mesh_ids = set()
-    n_inexact = 0
-    for f in frames:
-        for cat, mid, sym, inexact in f["objects"]:
-            per_category[cat] += 1
-            per_symmetry[sym] = per_symmetry.get(sym, 0) + 1
-            mesh_ids.add(mid)
-            n_inexact += int(inexact)
-    info = {
-        "generator_version": GENERATOR_VERSION,
-        "split": split,
-        "seed": int(seed),
-        "degrade": degrade,
-        "inexact_cad": float(inexact_cad),
-        "counterpart_probability": float(counterpart_probability),
-        "degrade_config": deg.to_dict(),
-        "scene_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.to_dict().items()},
-        "shape_seed_range": list(SPLITS[split]),
-        "image_size": list(cfg.image_size),
-        "counts": {"frames": len(frames), "scenes": n_scenes,
-                   "objects": int(sum(per_category.values())), "per_category": per_category,
-                   "per_symmetry": dict(sorted(per_symmetry.items())), "gt_meshes": len(mesh_ids),
-                   "inexact_cad_objects": n_inexact,
-                   "mesh_files": len(list((out / "meshes").iterdir()))},
-        "frame_ids": [f["frame_id"] for f in frames],
-    }
-    write_info(out, info)
-    return info

@@ -20,11 +20,7 @@ Two phases, as in glue-factory's ``eval_pipeline``:
 Each instance is aligned with its own (GT or degraded) input mask, so there are no duplicates and
 matching is one to one: the scene-level NMS of ``protocol`` is not needed here.
 
-Variants (:data:`VARIANTS`, the paper's headline figures's ablation): ``nn``, ``mutual_nn``, ``mutual_knn`` (matchers,
-geometric filter off), ``full`` (mutual k-NN + filter + our geometric verification over the
-3 best views, the default ``AlignerConfig``) on the model under test, and ``untrained`` (the full method on an untrained
-encoder of the same architecture); ``paper`` (verification off: docs/method.md as written),
-``turns`` adds the half-turn hypotheses, the free-space term and the translation ICP.
+The variants it runs and the ablation ladders are defined in ``eval.variants``.
 """
 
 from __future__ import annotations
@@ -43,74 +39,22 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm import tqdm
 
-from ..config import AlignerConfig
 from ..errors import InputError, StaleCacheError
 from ..io import write_json_atomic
 from ..types import TIMING_KEYS, AlignmentResult, Observation, Transform9D
 from .errors import AccuracyConfig, PoseErrors, pose_errors
 from .protocol import summarize_accuracy
+from .variants import Variant, resolve_variants
 
 EXPORT_FORMAT = "sufleca-export"
 THRESHOLDS = tuple(range(5, 41))  # cm, degrees, percent (docs/conventions.md, Error metrics)
 ON_STALE = ("rebuild", "error")
 
 
-@dataclasses.dataclass(frozen=True)
-class Variant:
-    """One configuration of the benchmark: ``AlignerConfig`` overrides and the features used.
-
-    features: ``"model"`` (the model under test) or ``"untrained"`` (random weights, same
-    architecture).
-    """
-
-    name: str
-    config: Mapping[str, Any]
-    features: str = "model"
-    description: str = ""
-
-    def aligner_config(self) -> AlignerConfig:
-        return AlignerConfig.from_dict(dict(self.config))
-
-
-_FILTER_OFF = {"enabled": False}
-_VERIFY_OFF = {"enabled": False}
-VARIANTS: dict[str, Variant] = {
-    # the paper's ablation ladder (supplement C), all without our geometric verification
-    "nn": Variant("nn", {"matcher": {"method": "nn"}, "filter": _FILTER_OFF, "verify": _VERIFY_OFF},
-                  description="NN, no filter, no verification"),
-    "mutual_nn": Variant("mutual_nn", {"matcher": {"method": "mutual_nn"}, "filter": _FILTER_OFF,
-                                       "verify": _VERIFY_OFF}, description="mutual NN, no filter, no verification"),
-    "mutual_knn": Variant("mutual_knn", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF,
-                                         "verify": _VERIFY_OFF},
-                          description="mutual k-NN, no filter, no verification"),
-    "paper": Variant("paper", {"verify": _VERIFY_OFF},
-                     description="the paper's method as written: mutual k-NN + filter, no verification"),
-    # the same ladder with our verification (the default)
-    "nn_verify": Variant("nn_verify", {"matcher": {"method": "nn"}, "filter": _FILTER_OFF},
-                         description="NN, no filter + verification"),
-    "mutual_nn_verify": Variant("mutual_nn_verify", {"matcher": {"method": "mutual_nn"}, "filter": _FILTER_OFF},
-                                description="mutual NN, no filter + verification"),
-    "mutual_knn_verify": Variant("mutual_knn_verify", {"matcher": {"method": "mutual_knn"}, "filter": _FILTER_OFF},
-                                 description="mutual k-NN, no filter + verification"),
-    "full": Variant("full", {}, description="mutual k-NN + filter + render-and-compare verification (the default)"),
-    "points": Variant("points", {"verify": {"mode": "points"}},
-                      description="mutual k-NN + filter + point-agreement verification (3 views)"),
-    "untrained": Variant("untrained", {}, features="untrained", description="full method, untrained encoder"),
-    "turns": Variant("turns", {"verify": {"mode": "points", "turns": 2, "free_space_weight": 1.0,
-                                          "refine_iters": 10}},
-                     description="points + half turns, free space, translation ICP"),
-}
-# The ablation ladders the report prints: each step adds one stage; the two differ only in verification.
-LADDERS: dict[str, tuple[str, ...]] = {
-    "paper (no verification)": ("nn", "mutual_nn", "mutual_knn", "paper"),
-    "with verification": ("nn_verify", "mutual_nn_verify", "mutual_knn_verify", "full"),
-}
-
-
 class AlignerLike(Protocol):
     """What the runner needs of an aligner (``pipeline.Aligner`` or a test double).
 
-    An aligner may also offer ``align_many(image, depth, camera, masks, cads, detection_scores)``
+    An aligner may also offer ``align_many(image, depth, camera, *, masks, cads, detection_scores)``
     (one featurisation per frame); the runner uses it when present.
     """
 
@@ -239,7 +183,7 @@ def _record(gt: GTRecord, variant: str, dataset_fp: str, result: AlignmentResult
     return rec
 
 
-def export_predictions(dataset: Any, aligner: AlignerLike, variant: str, path: str | Path,
+def export_predictions(dataset: Any, aligner: AlignerLike, variant: str, *, path: str | Path,
                        gt: Sequence[GTRecord] | None = None, on_stale: str = "rebuild",
                        progress: bool = True) -> list[dict[str, Any]]:
     """Phase 1: predictions of ``aligner`` for the instances ``gt`` (default: all) -> JSON lines.
@@ -286,7 +230,8 @@ def export_predictions(dataset: Any, aligner: AlignerLike, variant: str, path: s
                 masks = [frame.masks == g.instance_id for g in items]
                 align_many = getattr(aligner, "align_many", None)
                 if align_many is not None:
-                    results = align_many(frame.rgb, frame.depth, frame.camera, masks, cads, [1.0] * len(items))
+                    results = align_many(frame.rgb, frame.depth, frame.camera, masks=masks, cads=cads,
+                                         detection_scores=[1.0] * len(items))
                 else:
                     results = [aligner.align(Observation(frame.rgb, frame.depth, m, frame.camera), c)
                                for m, c in zip(masks, cads)]
@@ -417,20 +362,7 @@ def confidence_summary(correct: Sequence[bool], confident: Sequence[bool | None]
 
 
 # ---------------------------------------------------------------------------------------------- runner
-def resolve_variants(names: Sequence[str | Variant] | None) -> list[Variant]:
-    """Variants by name (all of :data:`VARIANTS` when ``None`` or empty) or given as ``Variant``s
-    (a settings sweep); unknown names fail; a repeated name counts once."""
-    if not names:
-        return list(VARIANTS.values())
-    given = {v.name: v for v in names if isinstance(v, Variant)}  # ad-hoc variants (settings sweeps)
-    unknown = [n for n in names if not isinstance(n, Variant) and n not in VARIANTS]
-    if unknown:
-        raise InputError(f"variant(s) {', '.join(map(repr, unknown))} unknown; choose from {', '.join(VARIANTS)}")
-    chosen = [v if isinstance(v, Variant) else VARIANTS[v] for v in names]
-    return list({v.name: given.get(v.name, v) for v in chosen}.values())
-
-
-def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | None = None,
+def run_benchmark(dataset: Any, out_dir: str | Path, *, variants: Sequence[str] | None = None,
                   limit: int | None = None, aligner_factory: AlignerFactory | None = None,
                   accuracy: AccuracyConfig | None = None, on_stale: str = "rebuild",
                   results_dir: str | Path | None = None, progress: bool = True,
@@ -464,7 +396,7 @@ def run_benchmark(dataset: Any, out_dir: str | Path, variants: Sequence[str] | N
                                "accuracy_config": acc.to_dict()}
     for v in chosen:
         aligner = factory(v)
-        recs = export_predictions(dataset, aligner, v.name, out / "exports" / f"{v.name}.jsonl", gt,
+        recs = export_predictions(dataset, aligner, v.name, path=out / "exports" / f"{v.name}.jsonl", gt=gt,
                                   on_stale=on_stale, progress=progress)
         scored = score_variant(gt, recs, acc)
         instances = scored.pop("instances")

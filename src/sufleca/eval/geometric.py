@@ -1,4 +1,4 @@
-"""Geometric metrics without a canonical object frame (CO3D; paper supplement, docs/conventions.md, Error metrics).
+"""Geometric metrics without a canonical object frame (CO3D; docs/conventions.md, Error metrics).
 
 Both geometries are compared in one frame (e.g. the world frame: the predicted CAD under
 ``T_world_from_cad_pred``, the GT geometry under its own pose):
@@ -183,7 +183,7 @@ def icp_rotation_deg(points_pred: np.ndarray, points_gt: np.ndarray, max_distanc
 
 
 # ---------------------------------------------------------------------------------------------- together
-def geometric_metrics(mesh_pred: Mesh, T_world_from_cad_pred: Transform9D, mesh_gt: Mesh,
+def geometric_metrics(mesh_pred: Mesh, T_world_from_cad_pred: Transform9D, *, mesh_gt: Mesh,
                       T_world_from_cad_gt: Transform9D, config: GeometricConfig | None = None
                       ) -> dict[str, float | bool]:
     """3D-IoU, ICP-Rot (degrees), ADD-S and ADD-S@threshold of one predicted CAD against the GT.

@@ -357,6 +357,16 @@ class Evaluation:
         }
 
 
+@dataclasses.dataclass
+class _Tally:
+    """What the scenes of one evaluation add up: per GT instance (index into the GT list) whether it
+    was matched correctly and its errors, per prediction its record."""
+
+    gt_correct: np.ndarray
+    gt_err: dict[int, dict[str, Any]]
+    pred_records: list[dict[str, Any]]
+
+
 def evaluate(predictions: Iterable[Prediction], gts: Iterable[GTInstance],
              config: ProtocolConfig | None = None) -> Evaluation:
     """Score predictions (scene frame) against GT instances with the protocol of ``config``.
@@ -380,81 +390,86 @@ def evaluate(predictions: Iterable[Prediction], gts: Iterable[GTInstance],
     for i, p in enumerate(preds):
         pred_by_scene[p.scene_id].append(i)
 
-    gt_correct = np.zeros(len(gt_all), dtype=bool)
-    gt_err: dict[int, dict[str, Any]] = {}
-    pred_records: list[dict[str, Any]] = [{} for _ in preds]
+    tally = _Tally(np.zeros(len(gt_all), dtype=bool), {}, [{} for _ in preds])
     for scene, idx in pred_by_scene.items():
-        scene_preds = [preds[i] for i in idx]
-        scores = ranking_scores(scene_preds, c.ranking)
-        order = rank_order(scores)
-        ranked = [scene_preds[k] for k in order]
-        ranked_idx = [idx[k] for k in order]
-        fate = ["" for _ in ranked]
-        active = np.array([wanted is None or p.category in wanted for p in ranked], dtype=bool)
-        for k in np.flatnonzero(~active):
-            fate[k] = "ignored_category"
-        keep = active.copy()
-        if c.nms and active.any():
-            sub = np.flatnonzero(active)
-            m = suppress_duplicates([ranked[k] for k in sub], c)
-            for k in sub[~m]:
-                fate[k] = "duplicate"
-                keep[k] = False
-        scene_gt = [gt_all[g] for g in gt_by_scene.get(scene, [])]
-        if c.cap_per_class:
-            counts = Counter(g.category for g in scene_gt)
-            capped = cap_per_class([p.category for p in ranked], counts, keep)
-            for k in np.flatnonzero(keep & ~capped):
-                fate[k] = "capped"
-            keep = capped
-        kept = np.flatnonzero(keep)
-        gt_local, err = match_scene([ranked[k] for k in kept], scene_gt, c.accuracy)
-        for j, k in enumerate(kept):
-            fate[k] = "matched" if gt_local[j] >= 0 else "unmatched"
-        for j, g_local in enumerate(gt_local):
-            if g_local >= 0:
-                g = gt_by_scene[scene][g_local]
-                gt_correct[g] = True
-                gt_err[g] = {"prediction": ranked[kept[j]].source, **err.row(j)}
-        # errors of unmatched GT against the nearest kept prediction of their class
-        for g_local, gt in enumerate(scene_gt):
-            g = gt_by_scene[scene][g_local]
-            if g in gt_err:
-                continue
-            same = [ranked[k] for k in kept if ranked[k].category == gt.category]
-            if same:
-                e = pose_errors([p.T_world_from_cad for p in same], [gt.T_world_from_cad] * len(same),
-                                gt.symmetry, c.accuracy)
-                b = int(np.argmin(e.translation_m))
-                gt_err[g] = {"prediction": same[b].source, "nearest_unmatched": True, **e.row(b)}
-        for k, (i, p) in enumerate(zip(ranked_idx, ranked)):
-            rec: dict[str, Any] = {"scene_id": p.scene_id, "category": p.category, "source": p.source,
-                                   "rank_score": _json_float(scores[order[k]]), "fate": fate[k]}
-            if fate[k] == "matched":
-                j = int(np.flatnonzero(kept == k)[0])
-                g = gt_by_scene[scene][gt_local[j]]
-                rec["gt"] = gt_all[g].instance_id
-                rec.update(err.row(j))
-            pred_records[i] = rec
+        _score_scene(preds, idx, gt_all, gt_by_scene.get(scene, []), c, wanted, tally)
 
     include = np.ones(len(gt_all), dtype=bool)
     if not c.count_scenes_without_predictions:
         include = np.array([g.scene_id in pred_by_scene for g in gt_all], dtype=bool)
     gt_used = [g for g, inc in zip(gt_all, include) if inc]
-    per, cat, inst = summarize_accuracy([g.category for g in gt_used], gt_correct[include],
+    per, cat, inst = summarize_accuracy([g.category for g in gt_used], tally.gt_correct[include],
                                         c.categories or None)
     gt_records = []
     for g, gt in enumerate(gt_all):
         if not include[g]:
             continue
         rec = {"scene_id": gt.scene_id, "category": gt.category, "instance_id": gt.instance_id,
-               "cad_id": gt.cad_id, "correct": bool(gt_correct[g])}
-        rec.update(gt_err.get(g, {"prediction": None, "translation_m": None, "rotation_deg": None,
-                                  "scale_pct": None}))
+               "cad_id": gt.cad_id, "correct": bool(tally.gt_correct[g])}
+        rec.update(tally.gt_err.get(g, {"prediction": None, "translation_m": None, "rotation_deg": None,
+                                        "scale_pct": None}))
         gt_records.append(rec)
     known = {g.scene_id for g in gts}
     unknown = {scene: len(idx) for scene, idx in sorted(pred_by_scene.items()) if scene not in known}
-    return Evaluation(per, cat, inst, gt_records, pred_records, c, unknown)
+    return Evaluation(per, cat, inst, gt_records, tally.pred_records, c, unknown)
+
+
+def _score_scene(preds: Sequence[Prediction], idx: Sequence[int], gt_all: Sequence[GTInstance],
+                 scene_gt_ids: Sequence[int], c: ProtocolConfig, wanted: set[str] | None, tally: _Tally) -> None:
+    """One scene of ``evaluate``: rank its predictions ``preds[idx]``, suppress duplicates, cap per
+    class, match greedily against its GT instances ``gt_all[scene_gt_ids]``, and record the outcome
+    of every prediction and GT instance in ``tally``."""
+    scene_preds = [preds[i] for i in idx]
+    scores = ranking_scores(scene_preds, c.ranking)
+    order = rank_order(scores)
+    ranked = [scene_preds[k] for k in order]
+    ranked_idx = [idx[k] for k in order]
+    fate = ["" for _ in ranked]
+    active = np.array([wanted is None or p.category in wanted for p in ranked], dtype=bool)
+    for k in np.flatnonzero(~active):
+        fate[k] = "ignored_category"
+    keep = active.copy()
+    if c.nms and active.any():
+        sub = np.flatnonzero(active)
+        m = suppress_duplicates([ranked[k] for k in sub], c)
+        for k in sub[~m]:
+            fate[k] = "duplicate"
+            keep[k] = False
+    scene_gt = [gt_all[g] for g in scene_gt_ids]
+    if c.cap_per_class:
+        counts = Counter(g.category for g in scene_gt)
+        capped = cap_per_class([p.category for p in ranked], counts, keep)
+        for k in np.flatnonzero(keep & ~capped):
+            fate[k] = "capped"
+        keep = capped
+    kept = np.flatnonzero(keep)
+    gt_local, err = match_scene([ranked[k] for k in kept], scene_gt, c.accuracy)
+    for j, k in enumerate(kept):
+        fate[k] = "matched" if gt_local[j] >= 0 else "unmatched"
+    for j, g_local in enumerate(gt_local):
+        if g_local >= 0:
+            g = scene_gt_ids[g_local]
+            tally.gt_correct[g] = True
+            tally.gt_err[g] = {"prediction": ranked[kept[j]].source, **err.row(j)}
+    # errors of unmatched GT against the nearest kept prediction of their class
+    for g_local, gt in enumerate(scene_gt):
+        g = scene_gt_ids[g_local]
+        if g in tally.gt_err:
+            continue
+        same = [ranked[k] for k in kept if ranked[k].category == gt.category]
+        if same:
+            e = pose_errors([p.T_world_from_cad for p in same], [gt.T_world_from_cad] * len(same),
+                            gt.symmetry, c.accuracy)
+            b = int(np.argmin(e.translation_m))
+            tally.gt_err[g] = {"prediction": same[b].source, "nearest_unmatched": True, **e.row(b)}
+    for k, (i, p) in enumerate(zip(ranked_idx, ranked)):
+        rec: dict[str, Any] = {"scene_id": p.scene_id, "category": p.category, "source": p.source,
+                               "rank_score": _json_float(scores[order[k]]), "fate": fate[k]}
+        if fate[k] == "matched":
+            j = int(np.flatnonzero(kept == k)[0])
+            rec["gt"] = gt_all[scene_gt_ids[gt_local[j]]].instance_id
+            rec.update(err.row(j))
+        tally.pred_records[i] = rec
 
 
 def evaluate_frames(frame_predictions: Iterable[FramePrediction], gts: Iterable[GTInstance],

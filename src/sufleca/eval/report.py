@@ -14,6 +14,7 @@ from typing import Any
 from ..types import TIMING_KEYS
 from .errors import AccuracyConfig
 from .protocol import Evaluation
+from .variants import LADDERS
 
 
 def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 1) -> str:
@@ -110,8 +111,6 @@ def benchmark_report(summary: Mapping[str, Any]) -> str:
              "Median errors (failures count as infinite):", median_error_table(v), "",
              "Median per-instance time by stage (ms, aligned instances):", timing_table(v), "",
              "All variants:", ablation_table(v)]
-    from .benchmark import LADDERS
-
     for title, names in LADDERS.items():
         if sum(n in v for n in names) >= 2:
             parts += ["", f"Ablation ladder, {title}:", ablation_table(v, names)]

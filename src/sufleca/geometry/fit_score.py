@@ -1,4 +1,4 @@
-"""The geometric fit score ``S_fit = log det Λ`` of a 9D alignment (paper Eq. 11, docs/method.md step 9) and
+"""The geometric fit score ``S_fit = log det Λ`` of a 9D alignment (docs/method.md, 9. Fit score) and
 the pose covariance ``Σ = Λ⁻¹`` that the same information matrix gives."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Surface normals from a depth map (docs/method.md, Feature model inputs).
+"""Surface normals from a depth map (docs/method.md, 4. Descriptors, Model inputs).
 
 One function, ``model_input_normals``, serves every place a feature model reads geometry:
 observation crops, training crops and render-pool views, so all three see the same artefacts.

@@ -2,8 +2,9 @@
 
 The render selection of docs/method.md step 5 commits to one view. Descriptors that confuse an object's
 front with its back (a weak or untrained model, near-symmetric shapes) then give a consistent but
-turned pose. With ``VerifyConfig.n_views > 1`` the aligner fits the best few views and keeps the
-pose whose posed CAD surface explains most of the observed points: the agreement below.
+turned pose. With ``VerifyConfig.n_views > 1`` the aligner fits the best few views and verification
+(step 10) keeps the best: ``turned_pose`` serves both modes, the agreement, free-space and
+translation-ICP functions below the point-agreement mode (``verification.points``).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def surface_agreement(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Tran
     return float(np.mean(np.isfinite(d)))
 
 
-def turned_pose(T_cam_from_cad: Transform9D, quarter_turns: int, lo_cad: np.ndarray, hi_cad: np.ndarray,
+def turned_pose(T_cam_from_cad: Transform9D, quarter_turns: int, *, lo_cad: np.ndarray, hi_cad: np.ndarray,
                 up_cad: np.ndarray | None = None) -> Transform9D:
     """The pose of the CAD turned by ``quarter_turns`` x 90 degrees about its up axis through the
     centre of its box ``[lo_cad, hi_cad]`` (CAD frame), with the per-axis scale chosen so that the
@@ -76,7 +77,7 @@ def turned_pose(T_cam_from_cad: Transform9D, quarter_turns: int, lo_cad: np.ndar
     return Transform9D(R_new, t_new, s_new)
 
 
-def free_space_violation(depth: np.ndarray, camera: Camera, P_cad: np.ndarray, T_cam_from_cad: Transform9D,
+def free_space_violation(depth: np.ndarray, camera: Camera, P_cad: np.ndarray, *, T_cam_from_cad: Transform9D,
                          tau: float) -> float:
     """Fraction of the posed CAD surface samples that lie in observed free space.
 
@@ -110,7 +111,7 @@ def free_space_violation(depth: np.ndarray, camera: Camera, P_cad: np.ndarray, T
     return float(np.mean(d_obs[valid] > z[valid] + tau))
 
 
-def refine_translation(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Transform9D, tau: float,
+def refine_translation(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Transform9D, *, tau: float,
                        iters: int = 10, reach: float = 3.0) -> Transform9D:
     """Translation-only ICP of the posed CAD surface onto the observed points.
 

@@ -1,4 +1,4 @@
-"""Geometric consistency of putative correspondences (docs/method.md step 7, §5.7, §5.9).
+"""Geometric consistency of putative correspondences (docs/method.md step 7).
 
 Correspondences (q_i, p_i), q_i in the camera frame and p_i in the CAD frame, related by the
 unknown ``q = R diag(s) p + t``. For a pair (i, j), ``‖q_i − q_j‖² = Σ_k s_k² Δ_k²`` with

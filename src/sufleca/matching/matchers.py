@@ -1,6 +1,6 @@
 """Descriptor matching between target (image) and source (render) points.
 
-docs/method.md step 6 and supplement C. Three matchers, chosen by ``MatcherConfig.method``:
+docs/method.md step 6 (Matching). Three matchers, chosen by ``MatcherConfig.method``:
 
 - ``"mutual_knn"`` (default, docs/method.md step 6): keep (i, j) when source j is among the k most similar
   sources of target i *and* target i among the k most similar targets of source j (k = 12); make
@@ -8,7 +8,7 @@ docs/method.md step 6 and supplement C. Three matchers, chosen by ``MatcherConfi
   keep M by farthest point sampling over their source 3D points ``p_cad``.
 - ``"mutual_nn"``: mutual nearest neighbours (mutual k-NN with k = 1, one-to-one by construction);
   the only cap is the same FPS cap to ``max_matches``.
-- ``"nn"`` (the baseline of supplement C): subsample each side to at most ``nn_max_points`` by FPS
+- ``"nn"`` (the paper's baseline, docs/method.md step 6): subsample each side to at most ``nn_max_points`` by FPS
   over its 3D points, assign each *source* point to its nearest *target* point in feature space
   (many sources may share a target), drop pairs with cosine below ``nn_min_cosine``, keep at most
   ``nn_max_matches`` by FPS over the source 3D points. (The paper subsamples "uniformly"; FPS is
@@ -353,7 +353,7 @@ def mutual_nn(target_desc: np.ndarray, source_desc: np.ndarray, block_size: int 
 
 def nearest_neighbour(target_desc: np.ndarray, source_desc: np.ndarray, min_cosine: float = -1.0,
                       block_size: int = 2048) -> Matches:
-    """Each source point assigned to its most similar target point (supplement C's baseline).
+    """Each source point assigned to its most similar target point (the paper's NN baseline, docs/method.md step 6).
 
     Args:
         target_desc: (Nt,D); source_desc: (Ns,D).
@@ -393,7 +393,7 @@ def _fps_cap(m: Matches, p_cad: np.ndarray, cap: int, seed: int) -> Matches:
 
 def match(target_desc: np.ndarray, source_desc: np.ndarray, q_cam: np.ndarray, p_cad: np.ndarray,
           cfg: MatcherConfig | None = None) -> Correspondences:
-    """Putative correspondences between target and source points (docs/method.md step 6, supplement C).
+    """Putative correspondences between target and source points (docs/method.md step 6).
 
     Args:
         target_desc: (Nt,D) descriptors of the target points (unit rows expected; normalised here).

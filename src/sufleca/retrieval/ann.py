@@ -62,7 +62,7 @@ class AnnIndex:
     ef_search: int = 256
 
     @classmethod
-    def build(cls, vectors: np.ndarray, kind: str = "auto", exact_max: int = 200_000, hnsw_m: int = 16,
+    def build(cls, vectors: np.ndarray, *, kind: str = "auto", exact_max: int = 200_000, hnsw_m: int = 16,
               ef_construction: int = 100, ef_search: int = 256) -> AnnIndex:
         """vectors: (N,D) float32, unit rows. ``kind="auto"`` picks exact up to ``exact_max`` rows."""
         _require_faiss()

@@ -36,6 +36,7 @@ from ..config import ConfigBase
 from ..errors import ConfigError, InputError, StaleCacheError
 from ..io import load_torch_file, save_torch_atomic
 from ..models.base import DenseFeaturizer
+from .pooling import patch_positions
 
 FORMAT = "sufleca-retrieval-head"
 FORMAT_VERSION = 1
@@ -65,14 +66,6 @@ class RetrievalHeadConfig(ConfigBase):
     @property
     def position_dim(self) -> int:
         return 2 + 4 * self.position_freqs if self.position_freqs else 0
-
-
-def patch_positions(rc: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
-    """Patch centres (n,2) float32 (x, y) in crop units, in [-0.5, 0.5], from (row, col) indices
-    (n,2) into an (h, w) descriptor map covering the crop."""
-    h, w = int(grid_hw[0]), int(grid_hw[1])
-    rc = np.asarray(rc, dtype=np.float32).reshape(-1, 2)
-    return np.stack([(rc[:, 1] + 0.5) / w - 0.5, (rc[:, 0] + 0.5) / h - 0.5], axis=1).astype(np.float32)
 
 
 def position_features(pos: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -218,7 +211,8 @@ def _auto_featurizer(base: DenseFeaturizer) -> tuple[DenseFeaturizer, str | None
     return load_head(p, base, blob=blob), None
 
 
-def _note(note: str | None) -> None:
+def print_note(note: str | None) -> None:
+    """Print a featuriser choice's note (``featurizer_and_note``) to stderr, one line; nothing for None."""
     if note:
         print(f"sufleca: note: {note}", file=sys.stderr)
 
@@ -230,12 +224,13 @@ def retrieval_featurizer(base: DenseFeaturizer, head: str | Path | None = "auto"
     None) -> the shipped head when it was trained on ``base`` (the default model), else ``base``
     with a one-line note on stderr saying so.
     """
-    feat, note = _featurizer_and_note(base, head)
-    _note(note)
+    feat, note = featurizer_and_note(base, head)
+    print_note(note)
     return feat
 
 
-def _featurizer_and_note(base: DenseFeaturizer, head: str | Path | None) -> tuple[DenseFeaturizer, str | None]:
+def featurizer_and_note(base: DenseFeaturizer, head: str | Path | None) -> tuple[DenseFeaturizer, str | None]:
+    """``retrieval_featurizer`` without printing: the featuriser and its note (None when there is none)."""
     if head in (None, "auto"):
         return _auto_featurizer(base)
     if head == "none":
@@ -266,29 +261,18 @@ def featurizer_for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], h
     index records (``meta["head_path"]``) when it still exists, else ``retrieval_featurizer(base)``
     (the index's own check then refuses a mismatch); any other ``head`` as ``retrieval_featurizer``.
     """
-    feat, note = _for_index(base, index_meta, head)
-    _note(note)
+    feat, note = featurizer_and_note_for_index(base, index_meta, head)
+    print_note(note)
     return feat
 
 
-def _for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], head: str | Path | None
-               ) -> tuple[DenseFeaturizer, str | None]:
+def featurizer_and_note_for_index(base: DenseFeaturizer, index_meta: Mapping[str, Any], head: str | Path | None
+                                  ) -> tuple[DenseFeaturizer, str | None]:
+    """``featurizer_for_index`` without printing: the featuriser and its note (None when there is none)."""
     if head in (None, "auto"):
         if base.weights_hash == index_meta.get("weights_hash"):
             return base, None
         recorded = index_meta.get("head_path")
         if recorded and resolve_head_reference(recorded).is_file():
             return load_head(resolve_head_reference(recorded), base), None
-    return _featurizer_and_note(base, head)
-
-
-def open_index(path: str | Path, base: DenseFeaturizer, head: str | Path | None = "auto"):
-    """``(index, featuriser)``: the retrieval index at ``path`` and the featuriser that reads it
-    (``featurizer_for_index``), checked against it (``StaleCacheError`` on a mismatch)."""
-    from .index import load_index
-
-    index = load_index(path)
-    feat, note = _for_index(base, index.meta, head)
-    index.check_featurizer(feat)  # a stale index is one line, with no note before it
-    _note(note)
-    return index, feat
+    return featurizer_and_note(base, head)

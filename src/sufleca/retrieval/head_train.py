@@ -89,7 +89,7 @@ class HeadTrainConfig(ConfigBase):
 class PatchSets:
     """Variable-size patch descriptor sets stored back to back: ``patches`` (P,D) float16, set ``i``
     is the ``count[i]`` rows after the previous sets' (``start[i]``); ``pos`` (P,2) float16 each
-    patch's crop position (``head.patch_positions``); ``cad`` (S,) int64 the CAD row of each set."""
+    patch's crop position (``pooling.patch_positions``); ``cad`` (S,) int64 the CAD row of each set."""
 
     patches: np.ndarray
     pos: np.ndarray
@@ -167,25 +167,25 @@ def head_cads(split: str, per_category: int, seed: int) -> list[tuple[str, int]]
     return out
 
 
-def query_crops(category: str, seed: int, n: int, rng: np.random.Generator, renderer, size: int,
+def query_crops(category: str, seed: int, n: int, *, rng: np.random.Generator, renderer, size: int,
                 tcfg: TemplateConfig, render_cfg: ObjectRenderConfig, split: str
                 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """``n`` query-like object crops of one shape (see the module docstring): ((n,S,S,3), n masks)."""
     masks_cfg = DegradeConfig.preset("full").masks
     crops, masks = [], []
     while len(crops) < n:
-        fr = sample_object_render(renderer, rng, split, render_cfg, shape=(category, seed))
+        fr = sample_object_render(renderer, rng, split, cfg=render_cfg, shape=(category, seed))
         inst = degrade_masks(fr.masks, np.zeros(fr.masks.shape), masks_cfg, int(rng.integers(2**31)))
         m = inst == 1
         if m.sum() < render_cfg.min_object_pixels // 2:
             continue
-        crop, cm = object_crop(fr.rgb, m, size, tcfg.crop_margin, tcfg.background)
+        crop, cm = object_crop(fr.rgb, m, size, margin=tcfg.crop_margin, background=tcfg.background)
         crops.append(crop)
         masks.append(cm)
     return np.stack(crops), masks
 
 
-def make_head_data(featurizer, cads: list[tuple[str, int]], queries_per_cad: int, split: str, seed: int,
+def make_head_data(featurizer, cads: list[tuple[str, int]], queries_per_cad: int, *, split: str, seed: int,
                    template_config: TemplateConfig | None = None, index_config: IndexConfig | None = None,
                    render_cfg: ObjectRenderConfig | None = None, max_query_patches: int = 512,
                    progress: bool = True) -> HeadData:
@@ -206,16 +206,18 @@ def make_head_data(featurizer, cads: list[tuple[str, int]], queries_per_cad: int
     for row, (cat, sd) in it:
         rng = np.random.default_rng([seed, row, sd])
         tset = render_templates(make_object(cat, sd).mesh, r_t, tcfg, size)
-        for described in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
+        for described in describe_crops(featurizer, tset.crops, tset.masks, config=icfg, positions=True):
             templates.add(described, row, skip_empty=True)
-        crops, masks = query_crops(cat, sd, queries_per_cad, rng, r_q, size, tcfg, rcfg, split)
-        for described in describe_crops(featurizer, crops, masks, icfg, max_patches=max_query_patches, positions=True):
+        crops, masks = query_crops(cat, sd, queries_per_cad, rng=rng, renderer=r_q, size=size, tcfg=tcfg, render_cfg=rcfg,
+                                   split=split)
+        for described in describe_crops(featurizer, crops, masks, config=icfg, max_patches=max_query_patches,
+                                        positions=True):
             queries.add(described, row)
     dim = int(featurizer.dim)
     return HeadData(cads=list(cads), templates=templates.build(dim), queries=queries.build(dim))
 
 
-def scene_head_data(featurizer, split: str, n_scenes: int, seed: int, n_views: int = 3,
+def scene_head_data(featurizer, split: str, n_scenes: int, *, seed: int, n_views: int = 3,
                     min_mask_pixels: int = 500, template_config: TemplateConfig | None = None,
                     index_config: IndexConfig | None = None, max_query_patches: int = 512,
                     progress: bool = True) -> HeadData:
@@ -261,14 +263,15 @@ def scene_head_data(featurizer, split: str, n_scenes: int, seed: int, n_views: i
                 if shape not in rows:
                     rows[shape] = len(rows)
                     tset = render_templates(make_object(*shape).mesh, r_t, tcfg, size)
-                    for described in describe_crops(featurizer, tset.crops, tset.masks, icfg, positions=True):
+                    for described in describe_crops(featurizer, tset.crops, tset.masks, config=icfg, positions=True):
                         templates.add(described, rows[shape], skip_empty=True)
-                crop, cm = object_crop(frame.rgb, m, size, tcfg.crop_margin, tcfg.background)
+                crop, cm = object_crop(frame.rgb, m, size, margin=tcfg.crop_margin,
+                                       background=tcfg.background)
                 crops.append(crop)
                 masks.append(cm)
                 owners.append(rows[shape])
         if crops:
-            for described, row in zip(describe_crops(featurizer, np.stack(crops), masks, icfg,
+            for described, row in zip(describe_crops(featurizer, np.stack(crops), masks, config=icfg,
                                                      max_patches=max_query_patches, positions=True), owners):
                 queries.add(described, row)
     dim = int(featurizer.dim)
@@ -405,7 +408,7 @@ def train_head(train: HeadData, val: HeadData, cfg: HeadTrainConfig, progress: b
     return head, history
 
 
-def data_key(featurizer, kind: str, params: dict[str, Any], tcfg: TemplateConfig, icfg: IndexConfig) -> str:
+def data_key(featurizer, kind: str, params: dict[str, Any], *, tcfg: TemplateConfig, icfg: IndexConfig) -> str:
     """Cache key of head data: the featuriser's hash, what was generated (``kind``, ``params``) and
     the template / index configs."""
     import hashlib
@@ -437,7 +440,7 @@ def cached(path, key: str, build, progress: bool = True) -> HeadData:
     return data
 
 
-def training_data(featurizer, cfg: HeadTrainConfig, folder, tcfg: TemplateConfig | None = None,
+def training_data(featurizer, cfg: HeadTrainConfig, folder, *, tcfg: TemplateConfig | None = None,
                   icfg: IndexConfig | None = None, progress: bool = True) -> tuple[HeadData, HeadData]:
     """(train, val) head data of ``cfg`` (object renders + room scenes), cached in ``folder``."""
     from pathlib import Path
@@ -449,13 +452,14 @@ def training_data(featurizer, cfg: HeadTrainConfig, folder, tcfg: TemplateConfig
                                            cfg.seed + 1)):
         cads = head_cads(split, n_cat, seed)
         obj_params = {"cads": cads, "q": n_q, "seed": seed, "r": cfg.query_render.to_dict(), "mq": cfg.max_query_patches}
-        parts = [cached(folder / f"objects_{split}.npz", data_key(featurizer, "objects", obj_params, tcfg, icfg),
-                        partial(make_head_data, featurizer, cads, n_q, split, seed, tcfg, icfg, cfg.query_render,
-                                cfg.max_query_patches, progress), progress)]
+        parts = [cached(folder / f"objects_{split}.npz", data_key(featurizer, "objects", obj_params, tcfg=tcfg, icfg=icfg),
+                        partial(make_head_data, featurizer, cads, n_q, split=split, seed=seed, template_config=tcfg,
+                                index_config=icfg, render_cfg=cfg.query_render,
+                                max_query_patches=cfg.max_query_patches, progress=progress), progress)]
         if n_sc:
             sc_params = {"split": split, "n": n_sc, "seed": seed, "views": cfg.scene_views, "mq": cfg.max_query_patches}
-            parts.append(cached(folder / f"scenes_{split}.npz", data_key(featurizer, "scenes", sc_params, tcfg, icfg),
-                                partial(scene_head_data, featurizer, split, n_sc, seed, cfg.scene_views,
+            parts.append(cached(folder / f"scenes_{split}.npz", data_key(featurizer, "scenes", sc_params, tcfg=tcfg, icfg=icfg),
+                                partial(scene_head_data, featurizer, split, n_sc, seed=seed, n_views=cfg.scene_views,
                                         template_config=tcfg, index_config=icfg,
                                         max_query_patches=cfg.max_query_patches, progress=progress),
                                 progress))

@@ -30,9 +30,8 @@ import hashlib
 import json
 import os
 import shutil
-import time
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,12 +40,11 @@ import torch
 
 from ..config import ConfigBase
 from ..errors import ConfigError, InputError, StaleCacheError, SuflecaError
-from ..render.mesh import Mesh, load_mesh, mesh_hash
+from ..render.mesh import Mesh
 from ..resume import remove_stale_temporaries
 from .ann import ANN_KINDS, AnnIndex, brute_force
-from .head import patch_positions
-from .pooling import gem_pool, masked_patch_descriptors
-from .templates import TemplateConfig, render_templates
+from .pooling import gem_pool, masked_patch_descriptors, patch_positions
+from .templates import TemplateConfig
 
 FORMAT = "sufleca-retrieval-index"
 FORMAT_VERSION = 1
@@ -171,7 +169,7 @@ def discover_cads(mesh_dirs: Sequence[str | os.PathLike], categories: Mapping[st
     return out
 
 
-def index_key(weights_hash: str, input_size: int, dim: int, template_config: TemplateConfig,
+def index_key(weights_hash: str, input_size: int, dim: int, *, template_config: TemplateConfig,
               index_config: IndexConfig) -> str:
     """16-hex-digit key of an index: the featuriser's weights hash, input size and dim, the template
     config and the descriptor-changing fields of the index config."""
@@ -189,14 +187,14 @@ def require_rgb(featurizer) -> None:
                          f"{featurizer.inputs!r}); retrieval reads RGB only: use an rgb model (--model default)")
 
 
-def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], config: IndexConfig,
+def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], *, config: IndexConfig,
                    max_patches: int | None = None, positions: bool = False) -> list[tuple[np.ndarray, ...]]:
     """Featurise object crops and extract (patch descriptors (n,D) float32, pooled (D,) float32) each.
 
     crops: (B,S,S,3) uint8 at the featuriser's input size; masks: B crop masks (any square size).
     ``max_patches`` defaults to ``config.max_patches``. An empty mask gives an (0,D) / zero pair.
     ``positions`` adds a third entry: the patches' centres (n,2) float32 (x, y) in crop units,
-    in [-0.5, 0.5] (``head.patch_positions``).
+    in [-0.5, 0.5] (``pooling.patch_positions``).
     """
     require_rgb(featurizer)
     cap = config.max_patches if max_patches is None else max_patches
@@ -218,7 +216,7 @@ def describe_crops(featurizer, crops: np.ndarray, masks: Sequence[np.ndarray], c
 class RetrievalIndex:
     """Pooled + dense template descriptors of a CAD library with per-category ANN partitions.
 
-    Build with ``build_index`` (or ``RetrievalIndex.build``), persist with ``save``, reopen with
+    Build with ``build.build_index``, persist with ``save``, reopen with
     ``load``. Arrays: ``pooled`` (N,D) float32; ``template_cad`` (N,) int32; ``template_view`` (N,)
     int16; ``patch_start`` (N,) int64; ``patch_count`` (N,) int32; ``patches`` (P,D) float16
     (possibly a read-only memory map).
@@ -341,7 +339,7 @@ class RetrievalIndex:
                              f"{', '.join(known) if known else '(none: the index has no categories)'}")
         return list(dict.fromkeys(names))
 
-    def coarse_search(self, query: np.ndarray, k: int, category: str | Sequence[str] | None = None,
+    def coarse_search(self, query: np.ndarray, k: int, *, category: str | Sequence[str] | None = None,
                       exact: bool = False, ef_search: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """Top-``k`` templates by inner product with the pooled ``query`` (D,) within the gate.
 
@@ -379,7 +377,9 @@ class RetrievalIndex:
                   "partitions": partitions})
         return m
 
-    def _write_into(self, tmp: Path, patches_written: bool = False) -> None:
+    def write_into(self, tmp: Path, *, patches_written: bool = False) -> None:
+        """Write the index's files into the folder ``tmp`` (``patches_written``: its patches.f16 is
+        there already), the manifest last and flushed to disk."""
         if not patches_written:
             with open(tmp / "patches.f16", "wb") as fh:
                 P = self.patches.shape[0]
@@ -409,10 +409,10 @@ class RetrievalIndex:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the index folder at ``path`` atomically (replacing an index already there)."""
         target = Path(path)
-        tmp = _temp_sibling(target)
+        tmp = temp_sibling(target)
         try:
-            self._write_into(tmp)
-            _commit_dir(tmp, target)
+            self.write_into(tmp)
+            commit_dir(tmp, target)
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -420,7 +420,7 @@ class RetrievalIndex:
         return target
 
     @classmethod
-    def load(cls, path: str | os.PathLike, featurizer=None, template_config: TemplateConfig | None = None,
+    def load(cls, path: str | os.PathLike, featurizer=None, *, template_config: TemplateConfig | None = None,
              index_config: IndexConfig | None = None, mmap: bool = True) -> RetrievalIndex:
         """Open the index folder ``path``; with ``featurizer`` / configs given, refuse a stale index
         (``StaleCacheError``). ``mmap`` memory-maps the dense patches instead of reading them."""
@@ -464,8 +464,8 @@ class RetrievalIndex:
             meta = {k: manifest[k] for k in ("weights_hash", "featurizer", "input_size", "dim", "key",
                                               "template_config", "index_config", "build_seconds")}
             key = index_key(meta["weights_hash"], meta["input_size"], meta["dim"],
-                             TemplateConfig.from_dict(meta["template_config"]),
-                             IndexConfig.from_dict(meta["index_config"]))
+                            template_config=TemplateConfig.from_dict(meta["template_config"]),
+                            index_config=IndexConfig.from_dict(meta["index_config"]))
         except (KeyError, TypeError, SuflecaError) as exc:
             raise InputError(f"retrieval index {str(root)!r}: incomplete or invalid manifest ({exc})") from None
         if key != meta["key"]:
@@ -481,20 +481,17 @@ class RetrievalIndex:
         index.check_configs(template_config, index_config)
         return index
 
-    @classmethod
-    def build(cls, sources: Iterable[CadSource], featurizer, **kwargs: Any) -> RetrievalIndex:
-        """Same as ``build_index``."""
-        return build_index(sources, featurizer, **kwargs)
 
-
-def load_index(path: str | os.PathLike, featurizer=None, template_config: TemplateConfig | None = None,
+def load_index(path: str | os.PathLike, featurizer=None, *, template_config: TemplateConfig | None = None,
                index_config: IndexConfig | None = None, mmap: bool = True) -> RetrievalIndex:
     """``RetrievalIndex.load``: open an index folder, refusing a stale one when ``featurizer`` (or a
     config) is given."""
-    return RetrievalIndex.load(path, featurizer, template_config, index_config, mmap)
+    return RetrievalIndex.load(path, featurizer, template_config=template_config, index_config=index_config, mmap=mmap)
 
 
-def _temp_sibling(target: Path) -> Path:
+def temp_sibling(target: Path) -> Path:
+    """A new temporary folder beside ``target`` (``.<name>.tmp-<pid>-<tag>``), after removing what
+    killed writers left there."""
     target.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(target.parent, prefix=f".{target.name}.")  # what a killed build left
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -502,7 +499,7 @@ def _temp_sibling(target: Path) -> Path:
     return tmp
 
 
-def _commit_dir(tmp: Path, target: Path) -> None:
+def commit_dir(tmp: Path, target: Path) -> None:
     """Rename ``tmp`` to ``target``; an existing ``target`` must be an index folder (replaced)."""
     if target.exists():
         if not (target / "manifest.json").is_file() and not (target.is_dir() and not any(target.iterdir())):
@@ -513,207 +510,3 @@ def _commit_dir(tmp: Path, target: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, target)
-
-
-class _PatchSink:
-    """Collects float16 patch rows in memory or streams them into a file."""
-
-    def __init__(self, dim: int, file: Path | None) -> None:
-        self.dim = dim
-        self.n = 0
-        self._chunks: list[np.ndarray] = []
-        self._fh = open(file, "wb") if file is not None else None  # noqa: SIM115 - closed by close()
-
-    def add(self, rows: np.ndarray) -> int:
-        start = self.n
-        r = np.ascontiguousarray(rows, dtype=np.float16)
-        if self._fh is not None:
-            self._fh.write(r.tobytes())
-        else:
-            self._chunks.append(r)
-        self.n += r.shape[0]
-        return start
-
-    def close(self) -> np.ndarray | None:
-        """Finish: the in-memory rows (P,D), or None when they went to the file (closed here)."""
-        if self._fh is not None:
-            self._fh.close()
-            return None
-        return np.concatenate(self._chunks) if self._chunks else np.zeros((0, self.dim), np.float16)
-
-
-# per worker process / Ray actor of a parallel build: its featuriser, renderer and configs
-_BUILD_WORKER: dict[str, Any] = {}
-
-
-@dataclasses.dataclass(frozen=True)
-class CadDescription:
-    """What indexing one CAD yields: its mesh hash and, per kept template view, the view index,
-    the patch descriptors (n,D) float16 and the pooled descriptor (D,) float32; or ``skip`` (why
-    the CAD is not indexed)."""
-
-    mesh_hash: str = ""
-    views: tuple[int, ...] = ()
-    patches: tuple[np.ndarray, ...] = ()
-    pooled: tuple[np.ndarray, ...] = ()
-    skip: str | None = None
-
-
-def describe_cad(src: CadSource, featurizer, renderer, tcfg: TemplateConfig, icfg: IndexConfig,
-                 skip_invalid: bool) -> CadDescription:
-    """Render and featurise one CAD's templates (``render_templates`` + ``describe_crops``)."""
-    try:
-        mesh = src.mesh if src.mesh is not None else load_mesh(src.path, up_axis=src.up_axis)
-    except InputError as exc:
-        if not skip_invalid:
-            raise
-        return CadDescription(skip=str(exc))
-    tset = render_templates(mesh, renderer, tcfg, int(featurizer.input_size))
-    described = describe_crops(featurizer, tset.crops, tset.masks, icfg)
-    keep = [(int(v), d, g) for v, (d, g) in zip(tset.views, described) if d.shape[0] > 0]
-    if not keep:
-        return CadDescription(skip="no template view shows the object")
-    return CadDescription(mesh_hash(mesh), tuple(k[0] for k in keep),
-                          tuple(np.ascontiguousarray(k[1], dtype=np.float16) for k in keep),
-                          tuple(np.asarray(k[2], dtype=np.float32) for k in keep))
-
-
-def _init_build_worker(model: str | None, head: str | None, device: str, tcfg: dict[str, Any],
-                       icfg: dict[str, Any]) -> None:
-    """Load the featuriser (``models.registry.load_featurizer`` + ``head.retrieval_featurizer``) and
-    a renderer once per worker of a parallel build; one torch thread each."""
-    from ..models.registry import load_featurizer
-    from ..parallel import one_thread_per_worker
-    from ..render.renderer import Renderer
-    from .head import retrieval_featurizer
-
-    one_thread_per_worker()
-    feat = retrieval_featurizer(load_featurizer(model, device=device), head)
-    t = TemplateConfig.from_dict(tcfg)
-    side = round(t.render_scale * int(feat.input_size))
-    _BUILD_WORKER.update(featurizer=feat, renderer=Renderer(side, side), tcfg=t, icfg=IndexConfig.from_dict(icfg))
-
-
-def _build_task(item: tuple[int, CadSource, bool]) -> tuple[int, CadDescription]:
-    i, src, skip_invalid = item
-    w = _BUILD_WORKER
-    return i, describe_cad(src, w["featurizer"], w["renderer"], w["tcfg"], w["icfg"], skip_invalid)
-
-
-def build_index(sources: Iterable[CadSource], featurizer, template_config: TemplateConfig | None = None,
-                index_config: IndexConfig | None = None, renderer=None, out: str | os.PathLike | None = None,
-                progress: bool = True, skip_invalid: bool = False, workers: int = 1, ray: str | None = None,
-                featurizer_spec: tuple[str | None, str | None, str] | None = None) -> RetrievalIndex:
-    """Render, featurise and index every CAD of ``sources``.
-
-    featurizer: any ``DenseFeaturizer``. renderer: a ``Renderer`` of side
-    ``round(template_config.render_scale * featurizer.input_size)`` (created when None). With
-    ``out``, dense patches stream to disk and the finished index is written there atomically (and
-    returned memory-mapped); without, it stays in memory (``save`` it later). ``skip_invalid``
-    records CADs whose mesh cannot be loaded in ``index.skipped`` instead of raising; a CAD none of
-    whose template renders shows the object is always skipped (and recorded).
-
-    workers > 1 or ray (``sufleca.parallel``): one task per CAD in worker processes or Ray actors,
-    each loading the featuriser named by ``featurizer_spec`` = (model, head, device) (it must be
-    what ``featurizer`` is; required then); the results are added in ``sources`` order, so the
-    index is the same as one process builds. Meshes travel to the workers by path.
-    """
-    tcfg = template_config or TemplateConfig()
-    icfg = index_config or IndexConfig()
-    size = int(featurizer.input_size)
-    dim = int(featurizer.dim)
-    parallel = workers > 1 or ray is not None
-    if parallel and featurizer_spec is None:
-        raise InputError("build_index: workers > 1 or ray need featurizer_spec (model, head, device)")
-    if renderer is None and not parallel:
-        from ..render.renderer import Renderer
-        side = round(tcfg.render_scale * size)
-        renderer = Renderer(side, side)
-    src_list = list(sources)
-    ids = [s.cad_id for s in src_list]
-    if len(set(ids)) != len(ids):
-        dup = next(i for i in ids if ids.count(i) > 1)
-        raise InputError(f"cad_id {dup!r} appears more than once")
-    require_rgb(featurizer)
-    tmp = _temp_sibling(Path(out)) if out is not None else None
-    t0 = time.perf_counter()
-    sink = None
-    try:
-        sink = _PatchSink(dim, tmp / "patches.f16" if tmp is not None else None)
-        cads: list[CadRecord] = []
-        skipped: list[dict[str, str]] = []
-        pooled, t_cad, t_view, p_start, p_count = [], [], [], [], []
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=len(src_list), desc="index", unit="cad")
-
-        def add(src: CadSource, d: CadDescription) -> None:
-            if d.skip is not None:
-                skipped.append({"cad_id": src.cad_id, "reason": d.skip})
-                return
-            row = len(cads)
-            for v, pt, g in zip(d.views, d.patches, d.pooled):
-                p_start.append(sink.add(pt))
-                p_count.append(pt.shape[0])
-                pooled.append(g)
-                t_cad.append(row)
-                t_view.append(v)
-            cads.append(CadRecord(cad_id=src.cad_id, mesh_path=str(Path(src.path).resolve()) if src.path else None,
-                                  category=src.category, mesh_hash=d.mesh_hash, n_templates=len(d.views)))
-
-        if not parallel:
-            for src in src_list:
-                add(src, describe_cad(src, featurizer, renderer, tcfg, icfg, skip_invalid))
-                if bar is not None:
-                    bar.update(1)
-        else:
-            from ..parallel import run_tasks
-
-            model, head, device = featurizer_spec
-            items = [(i, dataclasses.replace(s, mesh=None) if s.path else s, skip_invalid)
-                     for i, s in enumerate(src_list)]
-            waiting: dict[int, CadDescription] = {}
-            nxt = 0
-            for _, res, err in run_tasks(_build_task, items, _init_build_worker,
-                                         (model, head, device, tcfg.to_dict(), icfg.to_dict()), workers, ray):
-                if err is not None:
-                    raise InputError(err)
-                waiting[res[0]] = res[1]
-                while nxt in waiting:  # add in source order: the same index whatever ran it
-                    add(src_list[nxt], waiting.pop(nxt))
-                    nxt += 1
-                if bar is not None:
-                    bar.update(1)
-        if bar is not None:
-            bar.close()
-        patches = sink.close()
-        if not cads:
-            raise InputError("retrieval index: no CAD could be indexed"
-                             + (f" ({skipped[0]['cad_id']}: {skipped[0]['reason']})" if skipped else ""))
-        meta = {"weights_hash": str(featurizer.weights_hash), "featurizer": type(featurizer).__name__,
-                "input_size": size, "dim": dim, "key": index_key(featurizer.weights_hash, size, dim, tcfg, icfg),
-                "template_config": tcfg.to_dict(), "index_config": icfg.to_dict(),
-                "build_seconds": round(time.perf_counter() - t0, 3)}
-        if getattr(featurizer, "head_path", None):  # a retrieval head loaded from a file (retrieval.head)
-            from .head import head_reference
-
-            meta["head_path"] = head_reference(featurizer.head_path)
-        if patches is None:  # streamed to tmp/patches.f16
-            patches = np.memmap(tmp / "patches.f16", dtype=np.float16, mode="r", shape=(sink.n, dim)) \
-                if sink.n else np.zeros((0, dim), np.float16)
-        index = RetrievalIndex(meta=meta, cads=cads, pooled=np.stack(pooled), template_cad=np.asarray(t_cad),
-                               template_view=np.asarray(t_view), patch_start=np.asarray(p_start),
-                               patch_count=np.asarray(p_count), patches=patches, skipped=skipped)
-        if tmp is None:
-            return index
-        index.meta["build_seconds"] = round(time.perf_counter() - t0, 3)
-        index._write_into(tmp, patches_written=True)
-        del index, patches
-        _commit_dir(tmp, Path(out))
-        return RetrievalIndex.load(out)
-    finally:
-        if sink is not None and sink._fh is not None and not sink._fh.closed:
-            sink._fh.close()
-        if tmp is not None and tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)

@@ -1,4 +1,4 @@
-"""Masked patch descriptors and their generalised-mean pooling (supplement F).
+"""Masked patch descriptors and their generalised-mean pooling (docs/method.md, Zero-shot retrieval).
 
 A retrieval image (a template render or a masked query crop) is featurised into a descriptor map
 ``(D,h,w)``; the object mask decides which of its ``h*w`` patches describe the object, and those
@@ -47,6 +47,14 @@ def patch_coverage(mask: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
     t = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]
     cov = F.adaptive_avg_pool2d(t, tuple(int(x) for x in grid_hw))
     return cov[0, 0].numpy()
+
+
+def patch_positions(rc: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
+    """Patch centres (n,2) float32 (x, y) in crop units, in [-0.5, 0.5], from (row, col) indices
+    (n,2) into an (h, w) descriptor map covering the crop."""
+    h, w = int(grid_hw[0]), int(grid_hw[1])
+    rc = np.asarray(rc, dtype=np.float32).reshape(-1, 2)
+    return np.stack([(rc[:, 1] + 0.5) / w - 0.5, (rc[:, 0] + 0.5) / h - 0.5], axis=1).astype(np.float32)
 
 
 def masked_patch_descriptors(fmap: np.ndarray | torch.Tensor, mask: np.ndarray, min_coverage: float = 0.5,

@@ -81,7 +81,7 @@ class QueryDescriptors:
     pooled: np.ndarray
 
 
-def describe_query(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, featurizer,
+def describe_query(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, *, featurizer,
                    config: SearchConfig | None = None) -> QueryDescriptors:
     """Crop, featurise and pool a masked image exactly as the index's templates were.
 
@@ -92,7 +92,7 @@ def describe_query(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, f
     require_rgb(featurizer)
     index.check_featurizer(featurizer)
     tc, ic = index.template_config, index.index_config
-    crop, crop_mask = object_crop(image, mask, featurizer.input_size, tc.crop_margin, tc.background)
+    crop, crop_mask = object_crop(image, mask, featurizer.input_size, margin=tc.crop_margin, background=tc.background)
     if cfg.grayscale_query:
         grey = np.round(crop.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32))
         crop = np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
@@ -138,7 +138,7 @@ def patch_similarity(query: np.ndarray, templates: Sequence[np.ndarray], symmetr
     return out
 
 
-def search(query: QueryDescriptors, index: RetrievalIndex, category: str | Sequence[str] | None = None,
+def search(query: QueryDescriptors, index: RetrievalIndex, *, category: str | Sequence[str] | None = None,
            top: int = 10, config: SearchConfig | None = None, timings: dict[str, float] | None = None
            ) -> list[RetrievalHit]:
     """Rank the index's CADs for already described query (see the module docstring).
@@ -153,7 +153,7 @@ def search(query: QueryDescriptors, index: RetrievalIndex, category: str | Seque
     t0 = time.perf_counter()
     k = min(cfg.coarse_k, n_avail)
     for _ in range(cfg.max_widen + 1):
-        c_scores, rows = index.coarse_search(query.pooled, k, category, exact=cfg.exact,
+        c_scores, rows = index.coarse_search(query.pooled, k, category=category, exact=cfg.exact,
                                              ef_search=max(cfg.ef_search, k))
         if len(np.unique(index.template_cad[rows])) >= top or k >= n_avail:
             break
@@ -186,7 +186,7 @@ def search(query: QueryDescriptors, index: RetrievalIndex, category: str | Seque
     return hits
 
 
-def retrieve(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, featurizer,
+def retrieve(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, *, featurizer,
              category: str | Sequence[str] | None = None, top: int = 10,
              config: SearchConfig | None = None) -> list[RetrievalHit]:
     """The ``top`` CADs of ``index`` that best match the object under ``mask`` in ``image``.
@@ -196,5 +196,5 @@ def retrieve(image: np.ndarray, mask: np.ndarray, index: RetrievalIndex, featuri
     library (``None``: all CADs; an unknown name raises ``InputError``). Returns at most ``top``
     ``RetrievalHit`` sorted best first (fewer when the gate holds fewer CADs).
     """
-    q = describe_query(image, mask, index, featurizer, config)
-    return search(q, index, category, top, config)
+    q = describe_query(image, mask, index, featurizer=featurizer, config=config)
+    return search(q, index, category=category, top=top, config=config)

@@ -51,7 +51,7 @@ class SilhouetteFeaturizer(DenseFeaturizer):
     levels within which a pixel counts as background; seed: draws the projection.
     """
 
-    def __init__(self, input_size: int = 64, dim: int = 32, grid: int = 16,
+    def __init__(self, input_size: int = 64, dim: int = 32, grid: int = 16, *,
                  scales: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0), background: tuple[int, int, int] = (128, 128, 128),
                  tolerance: float = 3.0, seed: int = 0, device: str | torch.device = "cpu") -> None:
         for name, value in (("input_size", input_size), ("dim", dim), ("grid", grid)):

@@ -1,7 +1,7 @@
 """Template views of a CAD for retrieval, and the object-centred crops both templates and queries use.
 
 Every CAD of a retrieval library is rendered from ``sum(views_per_ring)`` (default 32 + 16 = 48)
-viewpoints (supplement F: 48 pre-rendered templates per CAD). Each ring is a Fibonacci spiral of
+viewpoints (48 templates per CAD, as in the paper; docs/method.md, Zero-shot retrieval). Each ring is a Fibonacci spiral of
 view directions over the spherical cap between ``polar_min_deg`` and ``polar_max_deg`` from the
 CAD's up axis (uniform in the cosine of the polar angle, so evenly spread over the cap; the default
 cap, 20°–100°, is biased to views from above the horizon, as indoor cameras see furniture); each
@@ -143,7 +143,7 @@ def _resize_rgb(rgb: np.ndarray, size: int) -> np.ndarray:
     return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def object_crop(image: np.ndarray, mask: np.ndarray, size: int, margin: float,
+def object_crop(image: np.ndarray, mask: np.ndarray, size: int, *, margin: float,
                 background: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """The object-centred square crop used for templates and queries alike.
 
@@ -199,7 +199,7 @@ def render_templates(mesh: Mesh, renderer, config: TemplateConfig, size: int) ->
         m = out.instance > 0
         if not m.any():
             continue
-        crop, crop_mask = object_crop(out.rgb, m, size, config.crop_margin, config.background)
+        crop, crop_mask = object_crop(out.rgb, m, size, margin=config.crop_margin, background=config.background)
         crops.append(crop)
         masks.append(crop_mask)
         views.append(v)

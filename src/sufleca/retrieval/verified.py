@@ -17,6 +17,7 @@ import numpy as np
 from ..errors import InputError
 from ..render.mesh import Mesh, check_cad_units, load_mesh
 from ..types import AlignmentResult, Observation, json_safe
+from ..verification import RenderOutcome
 from .search import RetrievalHit, retrieve
 
 
@@ -36,17 +37,17 @@ class Candidate:
         """The entry of ``result.json``'s ``candidates`` list."""
         r = self.result
         T = r.T_cam_from_cad
-        ver = r.diagnostics.get("verification") if isinstance(r.diagnostics.get("verification"), dict) else None
+        ver = r.verification if isinstance(r.verification, RenderOutcome) else None  # render-and-compare's terms
         return json_safe({
             "rank": self.hit.rank, "cad_id": self.hit.cad_id, "mesh_path": self.hit.mesh_path,
             "category": self.hit.category, "retrieval_score": float(self.hit.score), "status": r.status,
             "verification_score": self.score, "confident": r.confident,
-            "depth_agreement": None if ver is None else ver.get("depth_agreement"),
+            "depth_agreement": None if ver is None else round(ver.score.depth_agreement, 6),
             "fit_score": r.fit_score, "chosen": self.chosen,
             "T_cam_from_cad": None if T is None else T.to_dict()})
 
 
-def align_retrieved(aligner: Any, observation: Observation, index: Any, featurizer: Any, k: int,
+def align_retrieved(aligner: Any, observation: Observation, index: Any, *, featurizer: Any, k: int,
                     category: str | None = None, up_axis: str = "+y", cad_scale: float = 1.0,
                     unit_check: bool = True, mesh_cache: dict[str, Mesh] | None = None
                     ) -> tuple[list[Candidate], int | None]:
@@ -54,13 +55,13 @@ def align_retrieved(aligner: Any, observation: Observation, index: Any, featuriz
     align each with ``aligner`` and choose the best explained. Returns the candidates in retrieval
     order (the chosen one marked) and the chosen index (None when none aligned).
 
-    featurizer: the one that reads ``index`` (``head.open_index``); CAD meshes are loaded from the
+    featurizer: the one that reads ``index`` (``open.open_index``); CAD meshes are loaded from the
     index's mesh paths with ``up_axis``, scaled by ``cad_scale`` and, with ``unit_check``, checked
     (``check_cad_units``); ``mesh_cache`` (path -> mesh) keeps them across calls (dataset runs).
     """
     if k < 1:
         raise InputError(f"--verify-top: must be >= 1, got {k}")
-    hits = retrieve(observation.image, observation.mask, index, featurizer, category=category, top=k)
+    hits = retrieve(observation.image, observation.mask, index, featurizer=featurizer, category=category, top=k)
     if not hits:
         raise InputError(f"--index: no CAD in the index matches (category {category!r})")
     meshes = []

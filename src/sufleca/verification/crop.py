@@ -33,7 +33,7 @@ class CropView:
         return int(self.mask.sum())
 
 
-def crop_view(mask: np.ndarray, depth: np.ndarray, camera: Camera, size: int, margin: float) -> CropView:
+def crop_view(mask: np.ndarray, depth: np.ndarray, camera: Camera, *, size: int, margin: float) -> CropView:
     """The ``CropView`` of the square box around ``mask`` (H,W bool) grown by ``margin`` of its side
     on each side (``models.base.square_crop_box``), ``depth`` (H,W metres) sampled at the crop's
     ``size`` x ``size`` pixel centres. Raises InputError on an empty mask or mismatched shapes."""

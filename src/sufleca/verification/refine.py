@@ -58,7 +58,7 @@ def _free_space_targets(out: RenderOutput, view: CropView, tau: float) -> tuple[
     return flags, targets
 
 
-def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, start_render: RenderOutput | None,
+def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, *, start_render: RenderOutput | None,
                 view: CropView, X_obs_cam: np.ndarray, tau: float, weights: tuple[float, float, float],
                 rounds: int, icp_steps: int, scale_bounds: tuple[float, float, float], reach: float = 3.0,
                 silhouette_weight: float = SILHOUETTE_PULL, renderer: Renderer | None = None) -> Refinement:
@@ -125,7 +125,7 @@ def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, sta
                                         point_weight=np.where(sil, silhouette_weight, POINT_REGULARISER))
         if T is best_T or not np.all(np.isfinite(T.s)) or not within_scale_bounds(T.s, *scale_bounds):
             break
-        score, new_out = score_pose(mesh, T, view, tau, weights, renderer)
+        score, new_out = score_pose(mesh, T, view, tau=tau, weights=weights, renderer=renderer)
         renders += 1
         if new_out is None or not score.score > best.score + 1e-9:
             break

@@ -112,7 +112,7 @@ def render_pose(mesh: Mesh, T_cam_from_cad: Transform9D, view: CropView,
     return ren.render(view.camera, [(mesh, T_cam_from_cad)], near=near, far=far)
 
 
-def score_pose(mesh: Mesh, T_cam_from_cad: Transform9D, view: CropView, tau: float,
+def score_pose(mesh: Mesh, T_cam_from_cad: Transform9D, view: CropView, *, tau: float,
                weights: tuple[float, float, float], renderer: Renderer | None = None
                ) -> tuple[RenderScore, RenderOutput | None]:
     """Render and score one pose; a pose that renders nothing gets ``FAILED_SCORE`` (never raises)."""

@@ -1,4 +1,5 @@
-"""The render-and-compare verification stage: hypotheses -> render scores -> refinement -> choice."""
+"""Render-and-compare verification (``verify.mode: render``, docs/method.md step 10a): hypotheses ->
+render scores -> refinement -> choice."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from ..render.mesh import Mesh
 from ..render.renderer import RenderOutput
 from ..types import Transform9D
 from .crop import CropView
+from .fits import FittedView
 from .refine import refine_pose
 from .scoring import RenderScore, score_pose
 
@@ -42,8 +44,10 @@ class Hypothesis:
 
 
 @dataclasses.dataclass(frozen=True)
-class VerificationOutcome:
-    """What the stage chose: the hypothesis, its refined pose and score, and what it took."""
+class RenderOutcome:
+    """What render-and-compare chose (``types.VerificationOutcome``): the hypothesis, its refined
+    pose and score (``total``: the score less the penalties), what it took, and every fitted view
+    with its status (``fitted``, best-ranked first; empty when called without them)."""
 
     chosen: Hypothesis
     T_cam_from_cad: Transform9D
@@ -55,6 +59,27 @@ class VerificationOutcome:
     confident: bool
     hypotheses: tuple[Hypothesis, ...]
     up_cam: np.ndarray | None = None
+    fitted: tuple[FittedView, ...] = ()
+    mode: str = dataclasses.field(default="render", init=False)
+
+    @property
+    def view(self) -> int:
+        return int(self.chosen.view)
+
+    @property
+    def choice_score(self) -> float | None:
+        """``total`` as ``result.json`` writes it (6 decimals; None when not finite), so that a
+        choice made again from ``result.json`` agrees with the one made here."""
+        return None if not math.isfinite(self.total) else round(self.total, 6)
+
+    def json_block(self) -> dict[str, Any]:
+        """``result.json``'s top-level ``verification`` object: ``to_dict``."""
+        return self.to_dict()
+
+    def json_diagnostics(self) -> dict[str, Any]:
+        """``turn_deg`` of the chosen pose and ``verified_views`` (each fitted view with its status)."""
+        return {"turn_deg": self.chosen.turn_deg,
+                "verified_views": [{"view": int(f.view), "status": f.status} for f in self.fitted]}
 
     def to_dict(self) -> dict[str, Any]:
         """The ``verification`` block of ``result.json``."""
@@ -77,12 +102,14 @@ def _weights(cfg: RenderCompareConfig) -> tuple[float, float, float]:
     return cfg.depth_weight, cfg.silhouette_weight, cfg.free_space_weight
 
 
-def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: CropView, X_obs_cam: np.ndarray,
+def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: CropView, *, X_obs_cam: np.ndarray,
                   cfg: RenderCompareConfig, scale_bounds: tuple[float, float, float],
-                  up_cam: np.ndarray | None = None) -> VerificationOutcome | None:
+                  up_cam: np.ndarray | None = None) -> RenderOutcome | None:
     """Choose among the turned correspondence fits by render-and-compare, refine the best few.
 
-    fits: (pool view, ``T_cam_from_cad``) of each successful fit, best-ranked view first. Every fit is
+    fits: (pool view, ``T_cam_from_cad``) of each successful fit, best-ranked view first; view: the
+    observation's ``CropView``; X_obs_cam: (N,3) lifted points, camera frame; scale_bounds: (min
+    scale, max scale, max aspect) a refined pose must keep. Every fit is
     turned by ``k * 360 / cfg.turns`` degrees about ``mesh.up`` (``geometry.verify.turned_pose``),
     rendered and scored (``scoring``); the ``cfg.refine_top`` best by total score with distinct
     scores (turns of a symmetric shape render alike) are refined (``refine.refine_pose``) and the
@@ -114,8 +141,8 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
                   if tilt_deg(T, mesh.up, up_cam) > 1.0]
     for v, T, upright in bases:
         for k in range(0, 4, step):
-            Tk = turned_pose(T, k, lo, hi, mesh.up)
-            sc, out = score_pose(mesh, Tk, view, tau, weights)
+            Tk = turned_pose(T, k, lo_cad=lo, hi_cad=hi, up_cad=mesh.up)
+            sc, out = score_pose(mesh, Tk, view, tau=tau, weights=weights)
             pen, tilt = penalty(Tk, k != 0)
             hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
     n_renders = len(hyps)
@@ -133,8 +160,9 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
             if h.score.failed or any(abs(h.total - t) < 1e-6 for t in refined):
                 continue
             refined.append(h.total)
-            ref = refine_pose(mesh, h.T_cam_from_cad, h.score, h.render, view, X_ref, tau, weights,
-                              cfg.refine_rounds, cfg.icp_steps, scale_bounds)
+            ref = refine_pose(mesh, h.T_cam_from_cad, h.score, start_render=h.render, view=view, X_obs_cam=X_ref,
+                              tau=tau, weights=weights, rounds=cfg.refine_rounds, icp_steps=cfg.icp_steps,
+                              scale_bounds=scale_bounds)
             n_renders += ref.renders
             total = ref.score.score - penalty(ref.T_cam_from_cad, h.turn_deg != 0)[0]
             if total > best_total + 1e-9:
@@ -142,5 +170,5 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
     confident = (not best_score.failed and best_score.depth_agreement >= cfg.confident_depth
                  and best_score.free_space <= cfg.confident_free_space)
     kept = tuple(dataclasses.replace(h, render=None) for h in hyps)
-    return VerificationOutcome(kept[best_i], best_T, best_score, best_total, best_steps, n_renders, tau,
-                               confident, kept, None if up_cam is None else np.asarray(up_cam, dtype=np.float64))
+    return RenderOutcome(kept[best_i], best_T, best_score, best_total, best_steps, n_renders, tau,
+                         confident, kept, None if up_cam is None else np.asarray(up_cam, dtype=np.float64))

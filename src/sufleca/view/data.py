@@ -476,7 +476,7 @@ def read_dataset_run(path: str | Path, extra: Sequence[str | Path] = ()) -> Data
 # one frame of a dataset run, with the dataset at hand
 
 
-def read_dataset_frame(data_root: str | Path, rows: Sequence[PredictionRow], depth: str = "finetuned",
+def read_dataset_frame(data_root: str | Path, rows: Sequence[PredictionRow], *, depth: str = "finetuned",
                        stride: int = 4, cad_root: str | Path | None = None, overlay: bool = True) -> AlignmentView:
     """The frame of ``rows`` (one scene and frame of a run) as an ``AlignmentView`` in that frame's
     camera frame, read from the ScanNet25k-layout dataset ``data_root`` the run was made on: its

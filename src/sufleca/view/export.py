@@ -115,9 +115,9 @@ def export(data: AlignmentView | DatasetRun, out_dir: str | Path) -> list[Path]:
 
 
 def _prepare(out_dir: str | Path) -> Path:
-    from ..cli.outputs import prepare_out_dir
+    from ..io import check_writable_dir
 
-    return prepare_out_dir(out_dir)
+    return check_writable_dir(out_dir, "--out")
 
 
 def external_urls(paths: Sequence[Path]) -> list[str]:

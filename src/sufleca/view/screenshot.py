@@ -40,7 +40,7 @@ def save_png_small(image: np.ndarray, path: str | Path, max_bytes: int = 300_000
     return out
 
 
-def take_screenshot(result: str | Path, out_png: str | Path, width: int = 1400, height: int = 860,
+def take_screenshot(result: str | Path, out_png: str | Path, *, width: int = 1400, height: int = 860,
                     data_root: str | Path | None = None, timeout: float = 120.0) -> Path:
     """Screenshot of ``sufleca view RESULT_DIR`` (``data_root``: ``--data``) into ``out_png``."""
     from .browser import Browser
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=None, metavar="ROOT", help="the dataset of a predict run")
     args = parser.parse_args(argv)
     try:
-        path = take_screenshot(args.result, args.out, args.width, args.height, args.data)
+        path = take_screenshot(args.result, args.out, width=args.width, height=args.height, data_root=args.data)
     except SuflecaError as exc:
         print(f"screenshot: error: {exc}", file=sys.stderr)
         return 2

@@ -364,7 +364,7 @@ def check_address(host: str, port: int) -> None:
             raise InputError(f"--host: cannot listen on {host} ({exc.strerror})") from None
 
 
-def start(path: str | Path, host: str = "127.0.0.1", port: int = 8080, extra_eval: Sequence[str | Path] = (),
+def start(path: str | Path, *, host: str = "127.0.0.1", port: int = 8080, extra_eval: Sequence[str | Path] = (),
           data_root: str | Path | None = None, verbose: bool = True) -> ViewHandle:
     """Read ``path``, start a viser server on ``host:port`` (0: a free port) and show it there.
     The input is read before the server starts: a folder it cannot show leaves no server behind."""
