@@ -172,10 +172,7 @@ def test_no_import_cycle_in_the_package():
 # ------------------------------------------------------------------------------------ layers
 ARCHITECTURE = SRC.parent / "docs" / "architecture.md"
 # Imports that go up a layer today, each with the reason it is left; remove an entry when it is fixed.
-KNOWN_UPWARD = {
-    ("sufleca.demo", "sufleca.cli.outputs"): "the demo writes its files with the command line's writer "
-                                             "(write_alignment_outputs belongs below cli/, e.g. in viz.py)",
-}
+KNOWN_UPWARD: dict[tuple[str, str], str] = {}
 
 
 def documented_layers(path: Path = ARCHITECTURE) -> dict[str, int]:

@@ -22,7 +22,9 @@ from typing_extensions import Self
 from .errors import ConfigError
 
 
-def _check(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
+def check_field(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
+    """Raise ``ConfigError("<cls>.<field>=<value>: <what>")`` unless ``cond``: the one validation line of
+    every config's ``__post_init__``."""
     if not cond:
         raise ConfigError(f"{cls}.{field}={value!r}: {what}")
 
@@ -103,12 +105,12 @@ class LiftConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.max_depth > 0, n, "max_depth", self.max_depth, "must be > 0")
-        _check(self.iqr_k >= 0, n, "iqr_k", self.iqr_k, "must be >= 0")
-        _check(self.voxel_grid >= 1, n, "voxel_grid", self.voxel_grid, "must be >= 1")
-        _check(self.voxel_min_points >= 1, n, "voxel_min_points", self.voxel_min_points, "must be >= 1")
-        _check(self.min_mask_pixels >= 0, n, "min_mask_pixels", self.min_mask_pixels, "must be >= 0")
-        _check(self.min_points >= 1, n, "min_points", self.min_points, "must be >= 1")
+        check_field(self.max_depth > 0, n, "max_depth", self.max_depth, "must be > 0")
+        check_field(self.iqr_k >= 0, n, "iqr_k", self.iqr_k, "must be >= 0")
+        check_field(self.voxel_grid >= 1, n, "voxel_grid", self.voxel_grid, "must be >= 1")
+        check_field(self.voxel_min_points >= 1, n, "voxel_min_points", self.voxel_min_points, "must be >= 1")
+        check_field(self.min_mask_pixels >= 0, n, "min_mask_pixels", self.min_mask_pixels, "must be >= 0")
+        check_field(self.min_points >= 1, n, "min_points", self.min_points, "must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,8 +123,8 @@ class SamplingConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.n_target >= 1, n, "n_target", self.n_target, "must be >= 1")
-        _check(self.n_select >= 1, n, "n_select", self.n_select, "must be >= 1")
+        check_field(self.n_target >= 1, n, "n_target", self.n_target, "must be >= 1")
+        check_field(self.n_select >= 1, n, "n_select", self.n_select, "must be >= 1")
 
 
 MATCHERS = ("nn", "mutual_nn", "mutual_knn")
@@ -144,12 +146,12 @@ class MatcherConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.method in MATCHERS, n, "method", self.method, f"must be one of {MATCHERS}")
-        _check(self.k >= 1, n, "k", self.k, "must be >= 1")
-        _check(self.max_matches >= 1, n, "max_matches", self.max_matches, "must be >= 1")
-        _check(self.min_matches >= 1, n, "min_matches", self.min_matches, "must be >= 1")
-        _check(-1 <= self.nn_min_cosine <= 1, n, "nn_min_cosine", self.nn_min_cosine, "must be in [-1, 1]")
-        _check(self.block_size >= 1, n, "block_size", self.block_size, "must be >= 1")
+        check_field(self.method in MATCHERS, n, "method", self.method, f"must be one of {MATCHERS}")
+        check_field(self.k >= 1, n, "k", self.k, "must be >= 1")
+        check_field(self.max_matches >= 1, n, "max_matches", self.max_matches, "must be >= 1")
+        check_field(self.min_matches >= 1, n, "min_matches", self.min_matches, "must be >= 1")
+        check_field(-1 <= self.nn_min_cosine <= 1, n, "nn_min_cosine", self.nn_min_cosine, "must be in [-1, 1]")
+        check_field(self.block_size >= 1, n, "block_size", self.block_size, "must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,11 +167,11 @@ class FilterConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.n_bins >= 1, n, "n_bins", self.n_bins, "must be >= 1")
-        _check(self.beta > 0, n, "beta", self.beta, "must be > 0")
-        _check(self.clique_budget >= 1, n, "clique_budget", self.clique_budget, "must be >= 1")
-        _check(0 <= self.delta <= 1, n, "delta", self.delta, "must be in [0, 1]")
-        _check(self.min_gated >= 1, n, "min_gated", self.min_gated, "must be >= 1")
+        check_field(self.n_bins >= 1, n, "n_bins", self.n_bins, "must be >= 1")
+        check_field(self.beta > 0, n, "beta", self.beta, "must be > 0")
+        check_field(self.clique_budget >= 1, n, "clique_budget", self.clique_budget, "must be >= 1")
+        check_field(0 <= self.delta <= 1, n, "delta", self.delta, "must be in [0, 1]")
+        check_field(self.min_gated >= 1, n, "min_gated", self.min_gated, "must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,23 +199,23 @@ class RansacConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.sample_size >= 4, n, "sample_size", self.sample_size, "must be >= 4")
-        _check(self.sampling in ("prosac", "uniform"), n, "sampling", self.sampling,
+        check_field(self.sample_size >= 4, n, "sample_size", self.sample_size, "must be >= 4")
+        check_field(self.sampling in ("prosac", "uniform"), n, "sampling", self.sampling,
                "must be 'prosac' or 'uniform'")
-        _check(self.scoring in ("msac", "magsac"), n, "scoring", self.scoring, "must be 'msac' or 'magsac'")
-        _check(1 <= self.min_iterations <= self.max_iterations, n, "min_iterations", self.min_iterations,
+        check_field(self.scoring in ("msac", "magsac"), n, "scoring", self.scoring, "must be 'msac' or 'magsac'")
+        check_field(1 <= self.min_iterations <= self.max_iterations, n, "min_iterations", self.min_iterations,
                "must be in [1, max_iterations]")
-        _check(0 < self.confidence < 1, n, "confidence", self.confidence, "must be in (0, 1)")
-        _check(self.threshold_ratio >= 0, n, "threshold_ratio", self.threshold_ratio, "must be >= 0")
-        _check(0 < self.threshold_percentile <= 100, n, "threshold_percentile", self.threshold_percentile,
+        check_field(0 < self.confidence < 1, n, "confidence", self.confidence, "must be in (0, 1)")
+        check_field(self.threshold_ratio >= 0, n, "threshold_ratio", self.threshold_ratio, "must be >= 0")
+        check_field(0 < self.threshold_percentile <= 100, n, "threshold_percentile", self.threshold_percentile,
                "must be in (0, 100]")
-        _check(self.threshold_min > 0, n, "threshold_min", self.threshold_min, "must be > 0")
-        _check(0 < self.min_scale < self.max_scale, n, "min_scale", self.min_scale,
+        check_field(self.threshold_min > 0, n, "threshold_min", self.threshold_min, "must be > 0")
+        check_field(0 < self.min_scale < self.max_scale, n, "min_scale", self.min_scale,
                "must be in (0, max_scale)")
-        _check(self.max_aspect > 1, n, "max_aspect", self.max_aspect, "must be > 1")
-        _check(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
-        _check(0 <= self.degeneracy_tol < 1, n, "degeneracy_tol", self.degeneracy_tol, "must be in [0, 1)")
-        _check(self.max_refit_rounds >= 1, n, "max_refit_rounds", self.max_refit_rounds, "must be >= 1")
+        check_field(self.max_aspect > 1, n, "max_aspect", self.max_aspect, "must be > 1")
+        check_field(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
+        check_field(0 <= self.degeneracy_tol < 1, n, "degeneracy_tol", self.degeneracy_tol, "must be in [0, 1)")
+        check_field(self.max_refit_rounds >= 1, n, "max_refit_rounds", self.max_refit_rounds, "must be >= 1")
 
 
 # docs/method.md step 0: the six fixed views (degrees).
@@ -236,12 +238,12 @@ class ViewsConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(len(self.azimuths_deg) == len(self.polars_deg) and len(self.azimuths_deg) >= 1, n,
+        check_field(len(self.azimuths_deg) == len(self.polars_deg) and len(self.azimuths_deg) >= 1, n,
                "azimuths_deg", self.azimuths_deg, "needs as many entries as polars_deg (>= 1)")
-        _check(self.radius_factor > 0, n, "radius_factor", self.radius_factor, "must be > 0")
-        _check(self.size >= 8, n, "size", self.size, "must be >= 8")
-        _check(0 < self.fov_y_deg < 180, n, "fov_y_deg", self.fov_y_deg, "must be in (0, 180)")
-        _check(0 < self.near < self.far, n, "near", self.near, "must be in (0, far)")
+        check_field(self.radius_factor > 0, n, "radius_factor", self.radius_factor, "must be > 0")
+        check_field(self.size >= 8, n, "size", self.size, "must be >= 8")
+        check_field(0 < self.fov_y_deg < 180, n, "fov_y_deg", self.fov_y_deg, "must be in (0, 180)")
+        check_field(0 < self.near < self.far, n, "near", self.near, "must be in (0, far)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,10 +262,10 @@ class PoolConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.crop_margin is None or 0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin,
+        check_field(self.crop_margin is None or 0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin,
                "must be None or in [0, 2]")
-        _check(self.n_select_points >= 1, n, "n_select_points", self.n_select_points, "must be >= 1")
-        _check(self.n_match_points >= 1, n, "n_match_points", self.n_match_points, "must be >= 1")
+        check_field(self.n_select_points >= 1, n, "n_select_points", self.n_select_points, "must be >= 1")
+        check_field(self.n_match_points >= 1, n, "n_match_points", self.n_match_points, "must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,21 +313,21 @@ class RenderCompareConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(16 <= self.size <= 512, n, "size", self.size, "must be in [16, 512]")
-        _check(0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin, "must be in [0, 2]")
-        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
-        _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
-        _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
+        check_field(16 <= self.size <= 512, n, "size", self.size, "must be in [16, 512]")
+        check_field(0 <= self.crop_margin <= 2, n, "crop_margin", self.crop_margin, "must be in [0, 2]")
+        check_field(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
+        check_field(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
+        check_field(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
         for f in ("depth_weight", "silhouette_weight", "free_space_weight", "anisotropy_weight", "turn_margin"):
-            _check(getattr(self, f) >= 0, n, f, getattr(self, f), "must be >= 0")
-        _check(self.refine_top >= 0, n, "refine_top", self.refine_top, "must be >= 0")
-        _check(self.refine_rounds >= 0, n, "refine_rounds", self.refine_rounds, "must be >= 0")
-        _check(self.icp_steps >= 1, n, "icp_steps", self.icp_steps, "must be >= 1")
-        _check(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
-        _check(0 <= self.confident_depth <= 1, n, "confident_depth", self.confident_depth, "must be in [0, 1]")
-        _check(0 <= self.confident_free_space <= 1, n, "confident_free_space", self.confident_free_space,
+            check_field(getattr(self, f) >= 0, n, f, getattr(self, f), "must be >= 0")
+        check_field(self.refine_top >= 0, n, "refine_top", self.refine_top, "must be >= 0")
+        check_field(self.refine_rounds >= 0, n, "refine_rounds", self.refine_rounds, "must be >= 0")
+        check_field(self.icp_steps >= 1, n, "icp_steps", self.icp_steps, "must be >= 1")
+        check_field(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
+        check_field(0 <= self.confident_depth <= 1, n, "confident_depth", self.confident_depth, "must be in [0, 1]")
+        check_field(0 <= self.confident_free_space <= 1, n, "confident_free_space", self.confident_free_space,
                "must be in [0, 1]")
-        _check(self.tilt_weight >= 0, n, "tilt_weight", self.tilt_weight, "must be >= 0")
+        check_field(self.tilt_weight >= 0, n, "tilt_weight", self.tilt_weight, "must be >= 0")
 
 
 VERIFY_MODES = ("render", "points")
@@ -362,14 +364,14 @@ class PointAgreementConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
-        _check(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
-        _check(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
-        _check(0 <= self.margin <= 1, n, "margin", self.margin, "must be in [0, 1] (1: only when a view fails)")
-        _check(self.free_space_weight >= 0, n, "free_space_weight", self.free_space_weight, "must be >= 0")
-        _check(self.refine_iters >= 0, n, "refine_iters", self.refine_iters, "must be >= 0")
-        _check(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
-        _check(self.max_surface_points >= 64, n, "max_surface_points", self.max_surface_points, "must be >= 64")
+        check_field(self.turns in (1, 2, 4), n, "turns", self.turns, "must be 1, 2 or 4")
+        check_field(self.tau_rel > 0, n, "tau_rel", self.tau_rel, "must be > 0")
+        check_field(self.tau_min > 0, n, "tau_min", self.tau_min, "must be > 0")
+        check_field(0 <= self.margin <= 1, n, "margin", self.margin, "must be in [0, 1] (1: only when a view fails)")
+        check_field(self.free_space_weight >= 0, n, "free_space_weight", self.free_space_weight, "must be >= 0")
+        check_field(self.refine_iters >= 0, n, "refine_iters", self.refine_iters, "must be >= 0")
+        check_field(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
+        check_field(self.max_surface_points >= 64, n, "max_surface_points", self.max_surface_points, "must be >= 64")
 
 
 def _moved_to_points(key: str) -> str:
@@ -402,8 +404,8 @@ class VerifyConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
-        _check(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
+        check_field(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
+        check_field(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
 
     @property
     def active(self) -> bool:
@@ -434,7 +436,7 @@ class AlignerConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _check(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
-        _check(self.max_pixels is None or (isinstance(self.max_pixels, int) and self.max_pixels >= 0), n,
+        check_field(self.n_source_points >= 1, n, "n_source_points", self.n_source_points, "must be >= 1")
+        check_field(self.max_pixels is None or (isinstance(self.max_pixels, int) and self.max_pixels >= 0), n,
                "max_pixels", self.max_pixels, "must be an integer >= 0, or None (0 or None: no limit)")
 

@@ -39,15 +39,15 @@ def make_demo_frame(seed: int = DEMO_SEED, degrade: str = "none"):
     return frame, meshes
 
 
-def run_demo(out_dir: str | Path, seed: int = DEMO_SEED, model=None, device: str = "cpu",
+def run_demo(out_dir: str | Path, *, seed: int = DEMO_SEED, model=None, device: str = "cpu",
              config: AlignerConfig | None = None, pool_cache: str | Path | None = None,
              degrade: str = "none", echo=print) -> dict[str, Any]:
     """Build the demo scene, align every object, write result.json / overlay.png / scene.glb.
 
     Returns the JSON payload (also written to ``out_dir/result.json``).
     """
-    from .cli.outputs import prepare_out_dir, write_alignment_outputs
     from .models.registry import load_featurizer
+    from .outputs import prepare_out_dir, write_alignment_outputs
     from .pipeline import Aligner
 
     out = prepare_out_dir(out_dir)

@@ -82,9 +82,9 @@ def test_loss_zero_at_exact_prediction_and_positive_otherwise():
     m = 8
     bins, target, inst = _problem(m)
     sym = torch.ones(1, 4, dtype=torch.long)
-    L = noc_loss(_peaked_logits(bins, m), target, inst, sym, m)
+    L = noc_loss(_peaked_logits(bins, m), target, inst, sym_order=sym, n_bins=m)
     assert float(L.total) < 1e-6 and L.n_pixels == 16
-    wrong = noc_loss(_peaked_logits((bins + 3) % m, m), target, inst, sym, m)
+    wrong = noc_loss(_peaked_logits((bins + 3) % m, m), target, inst, sym_order=sym, n_bins=m)
     assert float(wrong.total) > 10
 
 
@@ -93,14 +93,14 @@ def test_loss_ignores_unannotated_pixels():
     bins, target, inst = _problem(m)
     target[0, :, :2] = float("nan")  # top two rows unannotated
     logits = _peaked_logits(bins, m).requires_grad_(True)
-    L = noc_loss(logits, target, inst, torch.ones(1, 2, dtype=torch.long), m)
+    L = noc_loss(logits, target, inst, sym_order=torch.ones(1, 2, dtype=torch.long), n_bins=m)
     assert L.n_pixels == 8 and float(L.total.detach()) < 1e-6
     L.total.backward()
     assert torch.all(logits.grad[0, :, :2] == 0)
     # garbage logits on the NaN pixels change nothing
     lg2 = logits.detach().clone()
     lg2[0, :, :2] = torch.randn(3 * m, 2, 4) * 100
-    L2 = noc_loss(lg2, target, inst, torch.ones(1, 2, dtype=torch.long), m)
+    L2 = noc_loss(lg2, target, inst, sym_order=torch.ones(1, 2, dtype=torch.long), n_bins=m)
     assert float(L2.total) == pytest.approx(float(L.total.detach()), abs=1e-7)
 
 
@@ -108,7 +108,7 @@ def test_loss_no_annotated_pixels_is_zero_with_graph():
     m = 4
     logits = torch.randn(1, 12, 2, 2, requires_grad=True)
     L = noc_loss(logits, torch.full((1, 3, 2, 2), float("nan")), torch.zeros(1, 2, 2, dtype=torch.long),
-                 torch.ones(1, 1, dtype=torch.long), m)
+                 sym_order=torch.ones(1, 1, dtype=torch.long), n_bins=m)
     assert L.n_pixels == 0 and float(L.total.detach()) == 0
     L.total.backward()  # still differentiable (DDP needs every parameter in the graph)
 
@@ -122,10 +122,10 @@ def test_symmetric_loss_rotated_target():
     logits = _peaked_logits(rot_bins, m)
     sym4 = torch.tensor([[4]])
     none = torch.tensor([[1]])
-    assert float(noc_loss(logits, target, inst, sym4, m).total) < 1e-5
-    assert float(noc_loss(logits, target, inst, none, m).total) > 1.0
+    assert float(noc_loss(logits, target, inst, sym_order=sym4, n_bins=m).total) < 1e-5
+    assert float(noc_loss(logits, target, inst, sym_order=none, n_bins=m).total) > 1.0
     # INF symmetry (36 steps) contains the 90 deg rotation too
-    assert float(noc_loss(logits, target, inst, torch.tensor([[INF_SYMMETRY_STEPS]]), m).total) < 1e-5
+    assert float(noc_loss(logits, target, inst, sym_order=torch.tensor([[INF_SYMMETRY_STEPS]]), n_bins=m).total) < 1e-5
 
 
 def test_symmetric_minimum_is_per_instance():
@@ -139,24 +139,24 @@ def test_symmetric_minimum_is_per_instance():
     pred[0, :2] = rotate_noc_about_up(t[0, :2], 4)[1]
     pred[0, 2:] = rotate_noc_about_up(t[0, 2:], 4)[2]
     logits = _peaked_logits((pred.permute(0, 3, 1, 2) * m).floor().long().clamp(0, m - 1), m)
-    both4 = noc_loss(logits, target, inst, torch.tensor([[4, 4]]), m)
-    first1_second2 = noc_loss(logits, target, inst, torch.tensor([[1, 2]]), m)
-    first4_second1 = noc_loss(logits, target, inst, torch.tensor([[4, 1]]), m)
+    both4 = noc_loss(logits, target, inst, sym_order=torch.tensor([[4, 4]]), n_bins=m)
+    first1_second2 = noc_loss(logits, target, inst, sym_order=torch.tensor([[1, 2]]), n_bins=m)
+    first4_second1 = noc_loss(logits, target, inst, sym_order=torch.tensor([[4, 1]]), n_bins=m)
     assert float(both4.total) < 1e-5
     assert float(first1_second2.total) > 1.0  # the first instance is not forgiven
     assert float(first4_second1.total) > 1.0  # the second instance is not forgiven
     # only the first instance's pixels contribute in first1_second2
-    lg_fixed = noc_loss(logits, target, inst, torch.tensor([[4, 2]]), m)
+    lg_fixed = noc_loss(logits, target, inst, sym_order=torch.tensor([[4, 2]]), n_bins=m)
     assert float(lg_fixed.total) < 1e-5
 
 
 def test_loss_shape_errors():
     with pytest.raises(InputError, match="target"):
         noc_loss(torch.zeros(1, 12, 2, 2), torch.zeros(1, 3, 3, 3), torch.zeros(1, 2, 2, dtype=torch.long),
-                 torch.ones(1, 1, dtype=torch.long), 4)
+                 sym_order=torch.ones(1, 1, dtype=torch.long), n_bins=4)
     with pytest.raises(InputError, match="instance"):
         noc_loss(torch.zeros(1, 12, 2, 2), torch.zeros(1, 3, 2, 2), torch.full((1, 2, 2), 3, dtype=torch.long),
-                 torch.ones(1, 1, dtype=torch.long), 4)
+                 sym_order=torch.ones(1, 1, dtype=torch.long), n_bins=4)
 
 
 def test_symmetric_noc_error():

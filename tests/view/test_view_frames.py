@@ -4,10 +4,7 @@ world poses come back into the frame's camera as the frame's own true poses."""
 import numpy as np
 import pytest
 
-from sufleca.data.dataset import FrameDataset
-from sufleca.data.make import make_dataset
-from sufleca.data.scannet25k import ScanNet25k, export_scannet25k, scene_name
-from sufleca.data.synthetic import SceneConfig
+from sufleca.data.scannet25k import ScanNet25k, scene_name
 from sufleca.eval.scan2cad import read_annotations
 from sufleca.geometry.transforms import quat_from_matrix
 from sufleca.render.mesh import load_mesh
@@ -15,14 +12,9 @@ from sufleca.view.data import PredictionRow, read_dataset_frame
 
 
 @pytest.fixture(scope="module")
-def s25(tmp_path_factory):
-    """One scene seen twice, from the test split, in the ScanNet25k layout."""
-    d = tmp_path_factory.mktemp("view_s25")
-    make_dataset(d / "frames", "test", 2, seed=5, degrade="mono", scene_config=SceneConfig().replace(n_views=2),
-                 progress=False)
-    frames = FrameDataset(d / "frames")
-    export_scannet25k(frames, d / "s25", progress=False)
-    return frames, d / "s25"
+def s25(export):
+    """Two scenes seen twice each, from the test split, in the ScanNet25k layout (tests/conftest.py)."""
+    return export
 
 
 def oracle_rows(root, ref):

@@ -117,9 +117,9 @@ def align_retrieved_cad(args: argparse.Namespace, aligner, observation, model):
 def run(args: argparse.Namespace) -> int:
     from ..io import check_writable_dir
     from ..models.registry import resolve_device
+    from ..outputs import prepare_out_dir, write_alignment_outputs
     from ..pool import default_cache_dir
     from ..render.mesh import check_cad_units, load_mesh
-    from .outputs import prepare_out_dir, write_alignment_outputs
 
     out = prepare_out_dir(args.out)
     pool_cache = check_writable_dir(args.pool_cache if args.pool_cache is not None else default_cache_dir(),

@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .outputs import prepare_out_dir
+    from ..outputs import prepare_out_dir
 
     prepare_out_dir(args.out)  # before the demo's imports and scene: a bad --out is one line, at once
     from ..demo import DEMO_SEED, run_demo

@@ -32,9 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..io import read_image, read_mask
     from ..models.registry import load_featurizer
+    from ..outputs import prepare_out_dir, write_json
     from ..retrieval import SearchConfig, describe_query, search
     from ..retrieval.open import open_index
-    from .outputs import prepare_out_dir, write_json
 
     if args.top < 1:
         raise InputError(f"--top: must be >= 1, got {args.top}")

@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
 
     import_viser()  # without the extra: one line saying how to install it, before any work
     if args.out is not None:
+        from ..outputs import prepare_out_dir
         from ..view.export import export
-        from .outputs import prepare_out_dir
 
         prepare_out_dir(args.out)
 

@@ -22,8 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import ConfigBase
-from ..errors import ConfigError
+from ..config import ConfigBase, check_field
 from ..geometry.transforms import rotation_about_axis
 from ..render.views import look_at, view_direction
 from ..types import Camera, Transform9D
@@ -32,11 +31,6 @@ from .dataset import CATEGORIES
 from .noc import noc_from_points
 from .procedural import make_object
 from .synthetic import SPLITS, random_background
-
-
-def _require(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
-    if not cond:
-        raise ConfigError(f"{cls}.{field}={value!r}: {what}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,16 +60,16 @@ class ObjectRenderConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _require(self.size >= 32, n, "size", self.size, "must be >= 32")
+        check_field(self.size >= 32, n, "size", self.size, "must be >= 32")
         for name in ("polar_deg", "distance", "fov_deg", "scale_jitter", "ambient"):
             lo, hi = getattr(self, name)
-            _require(lo <= hi, n, name, (lo, hi), "needs min <= max")
-        _require(0 < self.polar_deg[0] and self.polar_deg[1] < 180, n, "polar_deg", self.polar_deg,
+            check_field(lo <= hi, n, name, (lo, hi), "needs min <= max")
+        check_field(0 < self.polar_deg[0] and self.polar_deg[1] < 180, n, "polar_deg", self.polar_deg,
                "must lie in (0, 180)")
-        _require(self.distance[0] > 0.5, n, "distance", self.distance, "must be > 0.5 extents")
-        _require(self.shapes_per_category is None or self.shapes_per_category >= 1, n, "shapes_per_category",
+        check_field(self.distance[0] > 0.5, n, "distance", self.distance, "must be > 0.5 extents")
+        check_field(self.shapes_per_category is None or self.shapes_per_category >= 1, n, "shapes_per_category",
                self.shapes_per_category, "must be >= 1 or None")
-        _require(0 <= self.occluder_probability <= 1, n, "occluder_probability", self.occluder_probability,
+        check_field(0 <= self.occluder_probability <= 1, n, "occluder_probability", self.occluder_probability,
                "must be in [0, 1]")
 
 

@@ -4,8 +4,9 @@ A detection's fitted centre ``t`` lies on the ray from its camera centre ``o`` i
 does not depend on the depth map's scale; its distance along the ray does. A detection is tried
 against every object of its class that has no member from its frame yet: the object's members and
 the detection are placed jointly (``place``: one centre, one depth-scale factor per member), and the
-detection joins when every corrected centre lies within ``assoc_perp_m`` of the joint centre and
-its own factor is within ``[1/assoc_depth_ratio, assoc_depth_ratio]``; among several objects the one
+detection joins when its corrected centre lies within ``assoc_perp_m`` of the joint centre and its
+factor is within ``[1/assoc_depth_ratio, assoc_depth_ratio]`` (only its own residual counts: an
+early member with a poor fit must not keep the others out); among several objects the one
 with the smallest residual wins, and with none it starts a new object. Detections are taken
 heaviest first, so that an object starts from its most trusted view. The CAD ids the detections
 name are not used: real detectors give one object different CADs in different frames.
@@ -21,12 +22,11 @@ from .place import place
 
 
 def associate(t_world: np.ndarray, o_world: np.ndarray, weights: np.ndarray, classes: Sequence[str],
-              frames: Sequence[str], *, assoc_perp_m: float = 0.25, assoc_depth_ratio: float = 1.35,
-              sigma_depth_scale: float = 0.15, only_new: bool = False) -> list[list[int]]:
+              frames: Sequence[str], *, assoc_perp_m: float = 0.35, assoc_depth_ratio: float = 1.6,
+              sigma_depth_scale: float = 0.15) -> list[list[int]]:
     """Groups (lists of member indices, each heaviest first) of the members with fitted centres
     ``t_world`` (n,3), camera centres ``o_world`` (n,3), weights (n,), classes and frames (n,);
-    groups in the order they were started. ``sigma_depth_scale``: the placement's prior;
-    ``only_new``: test the detection's own residual only (not every member's)."""
+    groups in the order they were started. ``sigma_depth_scale``: the placement's prior."""
     t = np.asarray(t_world, dtype=np.float64)
     o = np.asarray(o_world, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
@@ -39,7 +39,7 @@ def associate(t_world: np.ndarray, o_world: np.ndarray, weights: np.ndarray, cla
             idx = [*members, i]
             p = place(t[idx], o[idx], w[idx], sigma_position_m=assoc_perp_m, sigma_depth_scale=sigma_depth_scale,
                       iterations=1)
-            res = float(p.residual_m[-1] if only_new else p.residual_m.max())
+            res = float(p.residual_m[-1])
             if res <= assoc_perp_m and 1.0 / assoc_depth_ratio <= p.depth_scales[-1] <= assoc_depth_ratio \
                     and res < best_res:
                 best, best_res = g, res

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..config import ConfigBase
-from ..errors import ConfigError
+from ..config import ConfigBase, check_field
 
 PLACEMENTS = ("joint", "mean")
 
@@ -14,11 +13,9 @@ PLACEMENTS = ("joint", "mean")
 class FusionConfig(ConfigBase):
     """Multi-view fusion of per-frame alignments into one pose per object.
 
-    Association (``associate``): a detection joins an object of its class seen in other frames when
-    the object's centre lies within ``assoc_perp_m`` of the detection's viewing ray (the line from its
-    camera through its fitted centre: exact in direction whatever the depth scale) and its distance
-    along the ray is within a factor ``assoc_depth_ratio`` of the detection's own (the depth scale
-    may be off by that much).
+    Association (``associate``): a detection joins an object of its class seen in other frames when,
+    placed jointly with the object's members, its corrected centre lies within ``assoc_perp_m`` of
+    the joint centre and its depth-scale factor within ``[1/assoc_depth_ratio, assoc_depth_ratio]``.
     Vote (``vote``): the rotation most members agree with within ``vote_deg`` (under the CAD's
     symmetry about its up axis ``up_cad``) wins; its agreeing members are averaged.
     Placement (``place``): the object's world centre and one depth-scale factor per frame, by
@@ -30,8 +27,8 @@ class FusionConfig(ConfigBase):
     carry at least this share of its total weight and there are two of them or more.
     """
 
-    assoc_perp_m: float = 0.25
-    assoc_depth_ratio: float = 1.35
+    assoc_perp_m: float = 0.35
+    assoc_depth_ratio: float = 1.6
     vote_deg: float = 20.0
     up_cad: tuple[float, float, float] = (0.0, 1.0, 0.0)
     placement: str = "joint"  # "joint" (centre and per-frame depth scales) or "mean"
@@ -43,17 +40,13 @@ class FusionConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        positive = ("assoc_perp_m", "vote_deg", "sigma_position_m", "sigma_depth_scale", "huber")
-        for name in positive:
-            if not float(getattr(self, name)) > 0:
-                raise ConfigError(f"{n}.{name}={getattr(self, name)!r}: must be > 0")
-        if self.placement not in PLACEMENTS:
-            raise ConfigError(f"{n}.placement={self.placement!r}: must be one of {PLACEMENTS}")
-        if not self.assoc_depth_ratio >= 1:
-            raise ConfigError(f"{n}.assoc_depth_ratio={self.assoc_depth_ratio!r}: must be >= 1")
-        if int(self.irls_iterations) != self.irls_iterations or self.irls_iterations < 1:
-            raise ConfigError(f"{n}.irls_iterations={self.irls_iterations!r}: must be an integer >= 1")
-        if not 0 <= self.confident_support <= 1:
-            raise ConfigError(f"{n}.confident_support={self.confident_support!r}: must lie in [0, 1]")
-        if len(self.up_cad) != 3 or not sum(float(x) ** 2 for x in self.up_cad) > 0:
-            raise ConfigError(f"{n}.up_cad={self.up_cad!r}: must be a nonzero 3-vector")
+        for name in ("assoc_perp_m", "vote_deg", "sigma_position_m", "sigma_depth_scale", "huber"):
+            check_field(float(getattr(self, name)) > 0, n, name, getattr(self, name), "must be > 0")
+        check_field(self.placement in PLACEMENTS, n, "placement", self.placement, f"must be one of {PLACEMENTS}")
+        check_field(self.assoc_depth_ratio >= 1, n, "assoc_depth_ratio", self.assoc_depth_ratio, "must be >= 1")
+        check_field(int(self.irls_iterations) == self.irls_iterations and self.irls_iterations >= 1, n,
+                    "irls_iterations", self.irls_iterations, "must be an integer >= 1")
+        check_field(0 <= self.confident_support <= 1, n, "confident_support", self.confident_support,
+                    "must lie in [0, 1]")
+        check_field(len(self.up_cad) == 3 and sum(float(x) ** 2 for x in self.up_cad) > 0, n, "up_cad", self.up_cad,
+                    "must be a nonzero 3-vector")

@@ -626,7 +626,7 @@ def _refit_kernel(M, D, obs, c0, R, s, max_iter, tol):
     return steps
 
 
-def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
+def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None, *,
                       init: Transform9D | None = None, max_iter: int = 100,
                       tol: float = 1e-12) -> Transform9D:
     """Weighted least-squares 9D fit: ``argmin Σ w_i ‖q_i − R diag(s) p_i − t‖²``, ``s > 0``.
@@ -675,7 +675,7 @@ def refit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     return Transform9D(R, t, s)
 
 
-def gauss_newton_plane_step(p_cad: np.ndarray, q_cam: np.ndarray, n_cam: np.ndarray, T: Transform9D,
+def gauss_newton_plane_step(p_cad: np.ndarray, q_cam: np.ndarray, n_cam: np.ndarray, T: Transform9D, *,
                             plane_weight: np.ndarray | float = 1.0,
                             point_weight: np.ndarray | float = 0.1) -> Transform9D:
     """One Gauss-Newton step of weighted point-to-plane plus point-to-point 9D alignment.

@@ -227,7 +227,7 @@ def _pack_permuted(adj, perm):
     return nbr
 
 
-def _max_clique(a: np.ndarray, budget: int) -> CliqueResult:
+def max_clique_unchecked(a: np.ndarray, budget: int) -> CliqueResult:
     """``max_clique`` on a validated bool adjacency (symmetric, False diagonal)."""
     n = a.shape[0]
     if n == 0:
@@ -271,7 +271,7 @@ def max_clique(adj: np.ndarray, budget: int = 20000) -> CliqueResult:
     """
     if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
         raise InputError(f"budget: must be an integer >= 1, got {budget!r}")
-    return _max_clique(check_adjacency(adj), int(budget))
+    return max_clique_unchecked(check_adjacency(adj), int(budget))
 
 
 def is_clique(adj: np.ndarray, nodes: np.ndarray) -> bool:

@@ -24,7 +24,7 @@ from ..config import FilterConfig
 from ..errors import InputError
 from ..geometry.arrays import point_pairs
 from ..types import Correspondences
-from .clique import _max_clique, check_adjacency
+from .clique import check_adjacency, max_clique_unchecked
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,7 +258,7 @@ def filter_correspondences(corr: Correspondences, cfg: FilterConfig | None = Non
     if scale is None:
         return corr, FilterInfo(None, 0, n, 0, True, False)
     adj = _graph_from(qa, pa, scale ** 2, float(cfg.beta))
-    clique = _max_clique(adj, cfg.clique_budget)  # symmetric with a False diagonal by construction
+    clique = max_clique_unchecked(adj, cfg.clique_budget)  # symmetric with a False diagonal by construction
     keep, applied = _gate(adj, clique.nodes, cfg.delta, cfg.min_gated)
     out = corr.subset(keep) if applied else corr
     return out, FilterInfo(float(scale), clique.size, int(keep.size), clique.expansions, clique.exact,

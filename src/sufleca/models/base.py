@@ -140,7 +140,7 @@ class DenseFeaturizer(abc.ABC):
         depths / cameras: each image's depth map (metres) and intrinsics (``model_inputs``), read
         only by ``rgbn`` featurisers."""
 
-    def featurize_points(self, image: np.ndarray, pixels: np.ndarray,
+    def featurize_points(self, image: np.ndarray, pixels: np.ndarray, *,
                          crop_mask: np.ndarray | None = None, crop_margin: float = 0.15,
                          depth: np.ndarray | None = None, camera: Camera | None = None) -> np.ndarray:
         """Descriptors (N,dim) float32, unit rows, at pixels (N,2) (u, v) of one (H,W,3) image.

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import ConfigBase, _check
+from ..config import ConfigBase, check_field
 from ..errors import InputError
 from ..io import load_torch_file, save_torch_atomic
 from .base import INPUTS, DenseFeaturizer, model_inputs
@@ -85,23 +85,23 @@ class FeatureModelConfig(ConfigBase):
     def __post_init__(self) -> None:
         n = type(self).__name__
         known = (SMALL_CNN,) + tuple(VIT_SPECS)
-        _check(self.encoder in known, n, "encoder", self.encoder, f"must be one of {known}")
-        _check(self.dim >= 1, n, "dim", self.dim, "must be >= 1")
-        _check(self.n_bins >= 2, n, "n_bins", self.n_bins, "must be >= 2")
-        _check(self.norm in NORMS, n, "norm", self.norm, f"must be one of {NORMS}")
-        _check(self.norm == "group" or self.encoder == SMALL_CNN, n, "norm", self.norm,
+        check_field(self.encoder in known, n, "encoder", self.encoder, f"must be one of {known}")
+        check_field(self.dim >= 1, n, "dim", self.dim, "must be >= 1")
+        check_field(self.n_bins >= 2, n, "n_bins", self.n_bins, "must be >= 2")
+        check_field(self.norm in NORMS, n, "norm", self.norm, f"must be one of {NORMS}")
+        check_field(self.norm == "group" or self.encoder == SMALL_CNN, n, "norm", self.norm,
                "'batch' is for the small CNN (the ViT encoders keep their LayerNorms and a GroupNorm head)")
-        _check(self.noc_input in ("descriptors", "features"), n, "noc_input", self.noc_input,
+        check_field(self.noc_input in ("descriptors", "features"), n, "noc_input", self.noc_input,
                "must be 'descriptors' or 'features'")
-        _check(self.inputs in INPUTS, n, "inputs", self.inputs, f"must be one of {INPUTS}")
-        _check(self.inputs == "rgb" or self.encoder == SMALL_CNN, n, "inputs", self.inputs,
+        check_field(self.inputs in INPUTS, n, "inputs", self.inputs, f"must be one of {INPUTS}")
+        check_field(self.inputs == "rgb" or self.encoder == SMALL_CNN, n, "inputs", self.inputs,
                "'rgbn' needs the small CNN (the ViT encoders take RGB only)")
-        _check(self.hidden >= 8, n, "hidden", self.hidden, "must be >= 8")
-        _check(self.noc_hidden >= 1, n, "noc_hidden", self.noc_hidden, "must be >= 1")
+        check_field(self.hidden >= 8, n, "hidden", self.hidden, "must be >= 8")
+        check_field(self.noc_hidden >= 1, n, "noc_hidden", self.noc_hidden, "must be >= 1")
         mult = 32 if self.encoder == SMALL_CNN else VIT_SPECS[self.encoder].patch_size
-        _check(self.input_size >= mult and self.input_size % mult == 0, n, "input_size", self.input_size,
+        check_field(self.input_size >= mult and self.input_size % mult == 0, n, "input_size", self.input_size,
                f"must be a positive multiple of {mult} for encoder {self.encoder}")
-        _check(len(self.cnn_channels) == 4 and len(self.cnn_blocks) == 4, n, "cnn_channels",
+        check_field(len(self.cnn_channels) == 4 and len(self.cnn_blocks) == 4, n, "cnn_channels",
                self.cnn_channels, "cnn_channels and cnn_blocks need 4 stages each")
 
     @property

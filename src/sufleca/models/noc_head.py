@@ -108,7 +108,7 @@ class NOCLoss:
     n_pixels: int
 
 
-def noc_loss(logits: torch.Tensor, target: torch.Tensor, instance: torch.Tensor,
+def noc_loss(logits: torch.Tensor, target: torch.Tensor, instance: torch.Tensor, *,
              sym_order: torch.Tensor, n_bins: int, lam: float = 0.33) -> NOCLoss:
     """Symmetry-aware binned NOC loss, averaged over annotated pixels.
 

@@ -329,7 +329,7 @@ class Renderer:
             obj.release()
 
     # -- rendering ----------------------------------------------------------------------------
-    def render(self, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]],
+    def render(self, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]], *,
                background: Any = (0, 0, 0), near: float = 0.1, far: float = 5.0,
                light_dir_cam: Any = None, ambient: float = 0.35, flat_color: Any = None) -> RenderOutput:
         """Render ``objects`` (mesh, ``T_cam_from_cad``) seen by ``camera``.

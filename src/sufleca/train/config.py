@@ -8,15 +8,10 @@ from typing import Any
 
 import yaml
 
-from ..config import ConfigBase
+from ..config import ConfigBase, check_field
 from ..data.objects import ObjectRenderConfig
 from ..errors import ConfigError
 from ..models.feature_model import FeatureModelConfig
-
-
-def _require(cond: bool, cls: str, field: str, value: Any, what: str) -> None:
-    if not cond:
-        raise ConfigError(f"{cls}.{field}={value!r}: {what}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,22 +59,22 @@ class TrainConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         n = type(self).__name__
-        _require(self.epochs >= 1, n, "epochs", self.epochs, "must be >= 1")
-        _require(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
-        _require(0 < self.lr_start and 0 < self.lr_peak and 0 < self.lr_end, n, "lr_peak", self.lr_peak,
+        check_field(self.epochs >= 1, n, "epochs", self.epochs, "must be >= 1")
+        check_field(self.batch_size >= 1, n, "batch_size", self.batch_size, "must be >= 1")
+        check_field(0 < self.lr_start and 0 < self.lr_peak and 0 < self.lr_end, n, "lr_peak", self.lr_peak,
                "learning rates must be > 0")
-        _require(self.warmup_epochs >= 0, n, "warmup_epochs", self.warmup_epochs, "must be >= 0")
-        _require(self.weight_decay >= 0, n, "weight_decay", self.weight_decay, "must be >= 0")
-        _require(0 <= self.crop_margin < 2, n, "crop_margin", self.crop_margin, "must be in [0, 2)")
-        _require(0 <= self.jitter_scale < 0.5, n, "jitter_scale", self.jitter_scale, "must be in [0, 0.5)")
-        _require(0 <= self.jitter_shift < 0.5, n, "jitter_shift", self.jitter_shift, "must be in [0, 0.5)")
-        _require(0 <= self.color_jitter < 1, n, "color_jitter", self.color_jitter, "must be in [0, 1)")
-        _require(self.num_threads >= 1, n, "num_threads", self.num_threads, "must be >= 1")
-        _require(self.data_workers >= 1, n, "data_workers", self.data_workers, "must be >= 1")
-        _require(self.loss_size is None or self.loss_size >= 4, n, "loss_size", self.loss_size, "must be >= 4")
-        _require(self.max_steps is None or self.max_steps >= 1, n, "max_steps", self.max_steps, "must be >= 1")
-        _require(self.object_renders >= 0, n, "object_renders", self.object_renders, "must be >= 0")
-        _require(all(len(x) == 2 and 0 < x[0] <= 1 and int(x[1]) >= 1 for x in self.symmetry_curriculum)
+        check_field(self.warmup_epochs >= 0, n, "warmup_epochs", self.warmup_epochs, "must be >= 0")
+        check_field(self.weight_decay >= 0, n, "weight_decay", self.weight_decay, "must be >= 0")
+        check_field(0 <= self.crop_margin < 2, n, "crop_margin", self.crop_margin, "must be in [0, 2)")
+        check_field(0 <= self.jitter_scale < 0.5, n, "jitter_scale", self.jitter_scale, "must be in [0, 0.5)")
+        check_field(0 <= self.jitter_shift < 0.5, n, "jitter_shift", self.jitter_shift, "must be in [0, 0.5)")
+        check_field(0 <= self.color_jitter < 1, n, "color_jitter", self.color_jitter, "must be in [0, 1)")
+        check_field(self.num_threads >= 1, n, "num_threads", self.num_threads, "must be >= 1")
+        check_field(self.data_workers >= 1, n, "data_workers", self.data_workers, "must be >= 1")
+        check_field(self.loss_size is None or self.loss_size >= 4, n, "loss_size", self.loss_size, "must be >= 4")
+        check_field(self.max_steps is None or self.max_steps >= 1, n, "max_steps", self.max_steps, "must be >= 1")
+        check_field(self.object_renders >= 0, n, "object_renders", self.object_renders, "must be >= 0")
+        check_field(all(len(x) == 2 and 0 < x[0] <= 1 and int(x[1]) >= 1 for x in self.symmetry_curriculum)
                and list(self.symmetry_curriculum) == sorted(self.symmetry_curriculum), n, "symmetry_curriculum",
                self.symmetry_curriculum, "needs (fraction in (0, 1], k >= 1) pairs in increasing fraction")
 

@@ -205,8 +205,8 @@ def _train_step(run: _Run, idx: torch.Tensor) -> Any:
     logits = F.interpolate(outp["noc_logits"], size=(run.loss_size, run.loss_size), mode="bilinear",
                            align_corners=False)
     sym = batch["sym"].clamp(min=symmetry_floor(cfg.symmetry_curriculum, run.step, run.total))
-    L = noc_loss(logits, batch["noc"].to(run.device), batch["inst"].to(run.device), sym.to(run.device),
-                 mcfg.n_bins, cfg.noc_lambda)
+    L = noc_loss(logits, batch["noc"].to(run.device), batch["inst"].to(run.device), sym_order=sym.to(run.device),
+                 n_bins=mcfg.n_bins, lam=cfg.noc_lambda)
     run.optimizer.zero_grad(set_to_none=True)
     L.total.backward()
     if cfg.grad_clip is not None:

@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from ..io import check_writable_dir, write_json_atomic
-from ..render.mesh import Mesh
-from ..types import AlignmentResult, Camera
-from ..viz import export_scene, overlay, save_png
+from .io import check_writable_dir, write_json_atomic
+from .render.mesh import Mesh
+from .types import AlignmentResult, Camera
+from .viz import export_scene, overlay, save_png
 
 
 def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
