@@ -32,6 +32,19 @@ def descendants(pid: int) -> set[int]:
     return found
 
 
+def spawned_workers(pid: int) -> set[int]:
+    """The descendants of ``pid`` that are multiprocessing's spawned workers (``spawn_main`` in their
+    command line; not its resource tracker)."""
+    out = set()
+    for p in descendants(pid):
+        try:
+            if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes():
+                out.add(p)
+        except (FileNotFoundError, ProcessLookupError):
+            pass
+    return out
+
+
 def alive(pid: int) -> bool:
     """Whether ``pid`` runs (a zombie, dead but not yet reaped, counts as ended)."""
     st = _stat(pid)

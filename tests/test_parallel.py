@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from processes import alive, descendants, kill_tree, wait_until
+from processes import alive, descendants, kill_tree, spawned_workers, wait_until
 from sufleca.errors import InputError
 from sufleca.models.registry import resolve_device
 from sufleca.parallel import run_tasks, start_ray, stateless
@@ -199,8 +199,10 @@ def test_workers_die_with_their_parent(sig):
     proc = subprocess.Popen([sys.executable, "-c", _SLEEPER], start_new_session=True)
     below: set[int] = set()
     try:
-        assert wait_until(lambda: len(descendants(proc.pid)) >= 2, 60)
-        time.sleep(1.0)  # the workers have started their tasks
+        # both workers spawned (not only the resource tracker and one worker: a signal in the middle of
+        # a spawn is another case), then time for them to import and start their tasks
+        assert wait_until(lambda: len(spawned_workers(proc.pid)) >= 2, 60)
+        time.sleep(2.0)
         below = descendants(proc.pid)
         proc.send_signal(sig)
         proc.wait(30)
