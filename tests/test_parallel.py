@@ -183,8 +183,12 @@ def test_predict_on_ray_equals_one_worker(ray_local, tmp_path):
     assert rows(tmp_path / "ray.csv") == rows(tmp_path / "one.csv")
 
 
+# SIGINT -> KeyboardInterrupt whatever the child inherits: an ignored SIGINT or a blocked signal mask
+# survive exec, and in a full test run the kill test's parent once never saw its SIGINT
 _SLEEPER = """
-import sys, time
+import signal, sys, time
+signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from sufleca.parallel import run_tasks, stateless
 for _ in run_tasks(stateless(time.sleep), [60.0] * 4, workers=2):
     pass
