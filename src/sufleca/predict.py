@@ -17,7 +17,6 @@ shared filesystem). The rows do not depend on how many workers ran them, nor on 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import sys
 from collections.abc import Sequence
@@ -26,6 +25,7 @@ from typing import Any, NamedTuple
 
 from .config import DEFAULT_VERIFY_TOP
 from .errors import InputError
+from .io import file_sha256
 from .resume import RunFolder, write_csv_atomic, write_part
 
 # What a row means; bump when a change of code changes the rows (parts of another format are refused).
@@ -224,15 +224,6 @@ def run_frame(worker: FrameWorker, index: int) -> str:
     rows = frame_rows(worker.data, ref, worker.aligner, worker.retrieval)
     write_part(worker.parts / part_name(ref.scene, ref.frame), rows, len(ref.detections))
     return part_name(ref.scene, ref.frame)
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 (hex) of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def model_identity(model: str | None) -> str:

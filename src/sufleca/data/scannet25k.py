@@ -90,6 +90,11 @@ class LoadedFrame:
     T_world_from_cam: Transform9D
 
 
+def cad_file(cad_root: Path, catid: str, model_id: str) -> Path:
+    """The mesh of a CAD in a ShapeNet-layout folder: ``<cad_root>/<catid>/<model_id>/models/model_normalized.obj``."""
+    return Path(cad_root) / catid / model_id / "models" / "model_normalized.obj"
+
+
 def read_matrix(path: Path, what: str) -> np.ndarray:
     """A whitespace-separated matrix file (``np.loadtxt``) as float64, or InputError naming it."""
     if not path.is_file():
@@ -176,7 +181,7 @@ class ScanNet25k:
                            Transform9D(R, M[:3, 3], np.ones(3)))
 
     def cad_path(self, det: Detection) -> Path:
-        return self.cad_root / det.catid / det.model_id / "models" / "model_normalized.obj"
+        return cad_file(self.cad_root, det.catid, det.model_id)
 
 
 def _detections(dets: list, where: str) -> list[Detection]:

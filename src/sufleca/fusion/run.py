@@ -9,7 +9,6 @@ every scene is done. Each CAD's symmetry about up is read from its mesh (``CadSy
 
 from __future__ import annotations
 
-import hashlib
 import math
 import sys
 from pathlib import Path
@@ -17,8 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from ..data.scannet25k import cad_file, read_matrix
 from ..errors import InputError
 from ..geometry.transforms import quat_from_matrix
+from ..io import file_sha256
 from ..resume import RunFolder, write_csv_atomic, write_part
 from .config import FusionConfig
 from .fuse import FusedObject, fuse_scene
@@ -34,8 +35,6 @@ def camera_centre(root: Path, scene: str, frame: str) -> np.ndarray | None:
     """The camera centre (3,) of a frame (``Images/<scene>/pose/<frame>.txt``, camera-to-world 4x4), or
     None when the pose is not finite (ScanNet marks lost tracking so). InputError when the file is
     missing or not a 4x4 matrix."""
-    from ..data.scannet25k import read_matrix
-
     path = root / "Images" / scene / "pose" / f"{frame}.txt"
     if not path.is_file():
         raise InputError(f"--predictions: frame {frame} of scene {scene} is not in --data {root} (no {path})")
@@ -47,8 +46,7 @@ def camera_centre(root: Path, scene: str, frame: str) -> np.ndarray | None:
 
 class CadSymmetry:
     """``symmetry_of(member)`` for ``fuse_scene``: the up-axis symmetry order of the member's CAD, read
-    from its mesh in the ShapeNet-layout folder ``cad_root`` (``<catid>/<model_id>/models/
-    model_normalized.obj``, the ScanNet25k layout's rule; ``geometry.symmetry``), once per CAD; 1
+    from its mesh in the ShapeNet-layout folder ``cad_root`` (``data.scannet25k.cad_file``, the ScanNet25k layout's rule; ``geometry.symmetry``), once per CAD; 1
     when the mesh is missing or unreadable."""
 
     def __init__(self, cad_root: Path, up: tuple[float, float, float]) -> None:
@@ -61,7 +59,7 @@ class CadSymmetry:
             from ..geometry.symmetry import mesh_up_symmetry_order
             from ..render.mesh import load_mesh
 
-            path = self.cad_root / member.catid / member.model_id / "models" / "model_normalized.obj"
+            path = cad_file(self.cad_root, member.catid, member.model_id)
             try:
                 mesh = load_mesh(path)
             except InputError:
@@ -85,10 +83,6 @@ def object_rows(objects: list[FusedObject]) -> list[list[str]]:
     return rows
 
 
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def fuse_predictions(predictions: str | Path, root: str | Path, out: str | Path, *, config: FusionConfig | None = None,
                      cad_root: str | Path | None = None, restart: bool = False, progress: bool = True) -> dict[str, Any]:
     """Fuse the predictions CSV of the dataset ``root`` into the objects CSV ``out`` (module docstring);
@@ -104,13 +98,14 @@ def fuse_predictions(predictions: str | Path, root: str | Path, out: str | Path,
     members, no_pose = read_members(predictions)
     scenes = by_scene(members)
     cads = Path(cad_root) if cad_root is not None else root / "cads"
-    settings = {"row_format": ROW_FORMAT, "columns": list(COLUMNS), "predictions_sha256": _file_sha256(predictions),
+    settings = {"row_format": ROW_FORMAT, "columns": list(COLUMNS), "predictions_sha256": file_sha256(predictions),
                 "data": str(root.resolve()), "cads": str(cads.resolve()), "config_hash": c.config_hash()}
     symmetry = CadSymmetry(cads, c.up_cad)
     n_objects = n_fused = n_bad_pose = 0
     with RunFolder(out.with_name(out.name + ".parts"), settings, restart=restart, what=f"--out {out}") as run:
         if restart:
             out.unlink(missing_ok=True)
+        merged: list[list[str]] = []
         for scene, group in tqdm(scenes.items(), desc="fuse", unit="scene", disable=not progress):
             name = f"{scene}.csv"
             rows, _ = run.read_part(name, len(group), len(COLUMNS))
@@ -127,7 +122,7 @@ def fuse_predictions(predictions: str | Path, root: str | Path, out: str | Path,
             n_objects += len(rows)
             n_fused += sum(int(r[COLUMNS.index("n_frames")]) for r in rows)
             n_bad_pose += len(group) - sum(int(r[COLUMNS.index("n_frames")]) for r in rows)
-        merged = [r for scene in scenes for r in run.read_part(f"{scene}.csv", len(scenes[scene]), len(COLUMNS))[0]]
+            merged += rows
         write_csv_atomic(out, merged, header=COLUMNS)
     return {"scenes": len(scenes), "objects": n_objects, "members": n_fused, "skipped_bad_pose": n_bad_pose,
             "rows_without_pose": no_pose, "csv": str(out)}
