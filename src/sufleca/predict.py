@@ -292,12 +292,12 @@ def predict(root: str | Path, out: str | Path, *, depth: str = "finetuned", work
         cache = pool_cache if pool_cache is not None else out.with_name(out.name + ".pools")
         rspec = None if retrieve is None else RetrieveSpec(str(retrieve), int(verify_top), bool(retrieve_only_missing))
         spec = WorkerSpec(model, device, str(cache), config, rspec, data_spec, str(run.path))
-        todo, n_before, n_redo = _frames_to_do(run, refs)
+        todo, n_before, n_redo, verified = _frames_to_do(run, refs)
         if limit is not None:
             todo = todo[: max(0, int(limit))]
         _run_frames(spec, data, todo, workers=workers, ray=ray, n_total=len(refs), n_before=n_before,
                     progress=progress)
-        n_rows = _merge_parts(run, refs, out)
+        n_rows = _merge_parts(run, refs, out, verified)
     return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "redone": n_redo,
             "finished": n_rows is not None, "rows": n_rows or 0, "csv": str(out) if n_rows is not None else None}
 
@@ -312,10 +312,12 @@ def _selected_frames(data: Any, scenes: Sequence[str] | None, root: str | Path) 
     return refs
 
 
-def _frames_to_do(run: RunFolder, refs: list[tuple[int, Any]]) -> tuple[list[int], int, int]:
-    """(frame indices whose part is missing or does not verify, frames done before, parts redone)."""
+def _frames_to_do(run: RunFolder, refs: list[tuple[int, Any]]
+                  ) -> tuple[list[int], int, int, dict[str, list[list[str]]]]:
+    """(frame indices whose part is missing or does not verify, frames done before, parts redone,
+    the rows of the parts that verified, by part name)."""
     present = run.part_names()
-    todo, n_redo = [], 0
+    todo, n_redo, verified = [], 0, {}
     for i, r in refs:
         name = part_name(r.scene, r.frame)
         if name not in present:
@@ -326,7 +328,9 @@ def _frames_to_do(run: RunFolder, refs: list[tuple[int, Any]]) -> tuple[list[int
             print(f"predict: redoing {name}: {why}", file=sys.stderr)
             todo.append(i)
             n_redo += 1
-    return todo, len(refs) - len(todo), n_redo
+        else:
+            verified[name] = rows
+    return todo, len(refs) - len(todo), n_redo, verified
 
 
 def _run_frames(spec: WorkerSpec, data: Any, todo: list[int], *, workers: int, ray: str | None, n_total: int,
@@ -349,12 +353,18 @@ def _run_frames(spec: WorkerSpec, data: Any, todo: list[int], *, workers: int, r
         bar.close()
 
 
-def _merge_parts(run: RunFolder, refs: list[tuple[int, Any]], out: Path) -> int | None:
+def _merge_parts(run: RunFolder, refs: list[tuple[int, Any]], out: Path,
+                 verified: dict[str, list[list[str]]]) -> int | None:
     """Merge every frame's part, sorted by (scene, frame, instance), into ``out``; returns the rows
-    written, or None when a part is still missing (nothing written)."""
+    written, or None when a part is still missing (nothing written). ``verified``: the rows of the
+    parts read and verified before the run; only the parts written since are read here."""
     merged: list[list[str]] = []
     for _, r in refs:
-        rows, why = run.read_part(part_name(r.scene, r.frame), len(r.detections), len(COLUMNS))
+        name = part_name(r.scene, r.frame)
+        if name in verified:
+            merged += verified[name]
+            continue
+        rows, why = run.read_part(name, len(r.detections), len(COLUMNS))
         if rows is None:
             if why != "missing":
                 raise InputError(f"--out {out}: part {part_name(r.scene, r.frame)} changed during the run ({why})")
