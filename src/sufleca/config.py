@@ -282,7 +282,8 @@ class RenderCompareConfig(ConfigBase):
     observed points, silhouette agreement where only free-space pixels outside the mask count
     against the pose, free-space share). The ``refine_top`` best are refined
     (``verification.refine``: up to ``refine_rounds`` renders, ``icp_steps`` ICP steps each, over at
-    most ``max_observed_points`` lifted points), and the best-scoring pose is kept. It is
+    most ``max_observed_points`` lifted points; a round that raises the score by less than
+    ``refine_min_gain`` is kept and ends the refinement), and the best-scoring pose is kept. It is
     ``confident`` when its depth agreement reaches ``confident_depth`` and its free-space share stays
     at or below ``confident_free_space``.
 
@@ -305,6 +306,7 @@ class RenderCompareConfig(ConfigBase):
     refine_top: int = 2
     refine_rounds: int = 6
     icp_steps: int = 2
+    refine_min_gain: float = 0.02
     max_observed_points: int = 1500
     confident_depth: float = 0.175
     confident_free_space: float = 0.1
@@ -323,6 +325,7 @@ class RenderCompareConfig(ConfigBase):
         check_field(self.refine_top >= 0, n, "refine_top", self.refine_top, "must be >= 0")
         check_field(self.refine_rounds >= 0, n, "refine_rounds", self.refine_rounds, "must be >= 0")
         check_field(self.icp_steps >= 1, n, "icp_steps", self.icp_steps, "must be >= 1")
+        check_field(self.refine_min_gain >= 0, n, "refine_min_gain", self.refine_min_gain, "must be >= 0")
         check_field(self.max_observed_points >= 64, n, "max_observed_points", self.max_observed_points, "must be >= 64")
         check_field(0 <= self.confident_depth <= 1, n, "confident_depth", self.confident_depth, "must be in [0, 1]")
         check_field(0 <= self.confident_free_space <= 1, n, "confident_free_space", self.confident_free_space,
@@ -392,7 +395,12 @@ class VerifyConfig(ConfigBase):
     and a confidence flag, all set in ``render`` (``RenderCompareConfig``); ``"points"``: point
     agreement, set in ``points`` (``PointAgreementConfig``). A turned or refined pose keeps the
     ``fit_score`` and the ``uncertainty`` of the correspondence fit it came from. ``n_views = 1``
-    with no turns and no refinement verifies nothing, as ``enabled = False``."""
+    with no turns and no refinement verifies nothing, as ``enabled = False``.
+
+    Candidate CADs of one instance (verified retrieval, ``Aligner.align_candidates``), in "render"
+    mode: with ``refine_candidates`` = n > 0, every candidate's selected view is fitted and its
+    turns rendered and compared (no refinement), and only the n best by that total get the other
+    views and the refinement; 0: every candidate in full."""
 
     MOVED: ClassVar[Mapping[str, str]] = {key: _moved_to_points(key) for key in (
         "turns", "tau_rel", "tau_min", "margin", "free_space_weight", "refine_iters", "max_surface_points",
@@ -401,6 +409,7 @@ class VerifyConfig(ConfigBase):
     enabled: bool = True
     mode: str = "render"
     n_views: int = 3
+    refine_candidates: int = 0
     render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
     points: PointAgreementConfig = dataclasses.field(default_factory=PointAgreementConfig)
 
@@ -408,6 +417,7 @@ class VerifyConfig(ConfigBase):
         n = type(self).__name__
         check_field(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
         check_field(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
+        check_field(self.refine_candidates >= 0, n, "refine_candidates", self.refine_candidates, "must be >= 0")
 
     @property
     def active(self) -> bool:

@@ -49,7 +49,7 @@ from .types import (
     Transform9D,
     VerificationOutcome,
 )
-from .verification import FittedView, verify
+from .verification import FittedView, render_target, verify
 
 CadLike = Mesh | str | Path
 MIN_MATCH_WEIGHT = 1e-3  # RANSAC / refit weight of a match whose similarity is <= 0
@@ -111,7 +111,10 @@ class _Instance:
     ``pixels`` (M,2), ``n_mask_pixels``); targets, target_pixels: step 3's FPS-ordered target points
     (N,3) camera frame and their pixels (N,2); desc: step 4's descriptors (N,D) float32 at them.
     For one CAD: mesh; scale_ratio: step 2; pool and pool_ms: step 0 and the time it took (left out
-    of the stage times); view_scores (n_views,) and selected: step 5."""
+    of the stage times); view_scores (n_views,) and selected: step 5, ranked: the views to fit;
+    fits: steps 6-9 per view fitted so far (``fork`` gives each candidate its own); target: the
+    observation's render-and-compare target (``verification.render_target``), made once for the
+    candidate CADs of ``align_candidates`` (None: ``verify`` makes it)."""
 
     obs: Observation
     timer: _Timer
@@ -125,10 +128,13 @@ class _Instance:
     pool_ms: float | None = None
     view_scores: np.ndarray | None = None
     selected: int | None = None
+    ranked: list[int] | None = None
+    fits: dict[int, _ViewFit] = dataclasses.field(default_factory=dict)
+    target: Any = None
 
     def fork(self) -> _Instance:
-        """The same instance with its own timer (``_Timer.fork``), for one more candidate CAD."""
-        return dataclasses.replace(self, timer=self.timer.fork())
+        """The same instance with its own timer (``_Timer.fork``) and fits, for one more candidate CAD."""
+        return dataclasses.replace(self, timer=self.timer.fork(), fits={})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,8 +205,10 @@ class Aligner:
     10    ``_verify``          ``verification.verify`` over the fits of the ranked views
     ====  ===================  ==========================================================
 
-    ``_fit_view`` runs steps 6-9 on one view; ``_result`` turns the instance's state and the
-    kept fit into the ``AlignmentResult`` (the only place its diagnostics are composed).
+    ``_fit_view`` runs steps 6-9 on one view, ``_verify_views`` those of the ranked views not fitted
+    yet and then step 10; ``_coarse_to_fine`` orders step 10 over candidate CADs
+    (``verify.refine_candidates``); ``_result`` turns the instance's state and the kept fit into the
+    ``AlignmentResult`` (the only place its diagnostics are composed).
     """
 
     def __init__(self, config: AlignerConfig | None = None, model: DenseFeaturizer | str | None = None,
@@ -277,8 +285,9 @@ class Aligner:
         gets its own pool, view selection, fit and verification. The choice is the ``ok`` result with
         the highest verification total (render-and-compare score less its penalties; with
         ``verify.mode`` "points", the point-agreement score; without verification, the fit score);
-        ties keep the earlier candidate. Returns the results (in ``cads`` order) and the chosen index
-        (None when no candidate aligned).
+        ties keep the earlier candidate. With ``verify.refine_candidates`` = n > 0 and more candidates
+        than n (render-and-compare), verification is coarse-to-fine (``_coarse_to_fine``). Returns
+        the results (in ``cads`` order) and the chosen index (None when no candidate aligned).
         """
         if not cads:
             raise InputError("align_candidates: no candidate CAD")
@@ -289,8 +298,18 @@ class Aligner:
         if obs.up_cam is None and self._wants_up():
             obs = dataclasses.replace(obs, up_cam=estimate_up(obs.depth, obs.camera))
         seen = self._observe(obs, None)
-        results = [seen if isinstance(seen, AlignmentResult) else self._align_cad(seen.fork(), self._mesh(c))
-                   for c in cads]
+        vcfg = self.config.verify
+        render = vcfg.active and vcfg.mode == "render"
+        if isinstance(seen, AlignmentResult):
+            results = [seen for _ in cads]
+        else:
+            if render:  # one crop, tolerance and prepared observed points for every candidate
+                seen.target = render_target(seen.obs, seen.lifted.X_cam, vcfg.render)
+                seen.timer.lap("featurize")
+            if render and 0 < vcfg.refine_candidates < len(cads):
+                results = self._coarse_to_fine(seen, [self._mesh(c) for c in cads], vcfg.refine_candidates)
+            else:
+                results = [self._align_cad(seen.fork(), self._mesh(c)) for c in cads]
         if resized is not None:
             results = [dataclasses.replace(r, resized=resized) for r in results]
         best, best_key = None, -math.inf
@@ -376,20 +395,46 @@ class Aligner:
         return np.ascontiguousarray(desc, dtype=np.float32)
 
     # ------------------------------------------------------------------ per CAD: steps 2, 0, 5, 10
-    def _align_cad(self, inst: _Instance, mesh: Mesh) -> AlignmentResult:
+    def _coarse_to_fine(self, seen: _Instance, meshes: Sequence[Mesh], n_full: int) -> list[AlignmentResult]:
+        """Verification of candidate CADs, coarse to fine: each candidate's selected view fitted and
+        that fit's turns rendered and compared, without refinement (``_align_cad`` ``coarse``); the
+        ``n_full`` best by that total (ties: the earlier) then get their other ranked views fitted
+        and the whole of step 10. The others keep their coarse result (a lower total than any of the
+        ``n_full``, whose full totals can only be higher)."""
+        insts, results = [], []
+        for m in meshes:  # each fork starts its clock when its own pass starts (``_Timer.fork``)
+            insts.append(seen.fork())
+            results.append(self._align_cad(insts[-1], m, coarse=True))
+        order = sorted(range(len(meshes)), key=lambda i: (-candidate_score(results[i]), i))
+        for i in order[:n_full]:
+            if insts[i].ranked is not None:  # it reached step 5
+                insts[i].timer.exclude()  # the other candidates' time since its coarse pass
+                results[i] = self._verify_views(insts[i])
+        return results
+
+    def _align_cad(self, inst: _Instance, mesh: Mesh, *, coarse: bool = False) -> AlignmentResult:
         """Steps 2, 0, 5, then 6-9 on the selected view (no verification) or on the ranked views and
-        step 10, for one CAD."""
+        step 10, for one CAD (``coarse``: ``_verify_views`` coarse)."""
         inst.mesh = mesh
         failure = self._check_scale(inst)
         if failure is not None:
             return self._result(inst, status="scale_out_of_range", message=failure)
         inst.timer.lap("featurize")
         inst.pool, inst.pool_ms = self._get_pool(inst)
-        ranked = self._select_view(inst)
+        inst.ranked = self._select_view(inst)
         inst.timer.lap("render_select")
         if not self.config.verify.active:
-            return self._result(inst, self._fit_view(inst, ranked[0]))
-        return self._verify(inst, [self._fit_view(inst, v) for v in ranked])
+            return self._result(inst, self._fit_view(inst, inst.ranked[0]))
+        return self._verify_views(inst, coarse=coarse)
+
+    def _verify_views(self, inst: _Instance, *, coarse: bool = False) -> AlignmentResult:
+        """Steps 6-9 on each ranked view not fitted yet and step 10 over their fits; ``coarse``: the
+        selected view only, and render-and-compare without refinement."""
+        views = inst.ranked[:1] if coarse else inst.ranked
+        for v in views:
+            if v not in inst.fits:
+                inst.fits[v] = self._fit_view(inst, v)
+        return self._verify(inst, [inst.fits[v] for v in views], coarse=coarse)
 
     def _check_scale(self, inst: _Instance) -> str | None:
         """Step 2: the CAD's units must admit a scale the 9D fit may take (e.g. not a CAD in
@@ -424,15 +469,17 @@ class Aligner:
         ranked = [int(best)] + [int(v) for v in np.argsort(-np.asarray(view_scores), kind="stable") if v != best]
         return ranked[: min(self.config.verify.n_views, pool.n_views)]
 
-    def _verify(self, inst: _Instance, fits: Sequence[_ViewFit]) -> AlignmentResult:
+    def _verify(self, inst: _Instance, fits: Sequence[_ViewFit], *, coarse: bool = False) -> AlignmentResult:
         """Step 10: ``verification.verify`` over the fits of the ranked views (the selected view's
-        first); the result keeps the correspondence fit the chosen pose came from, with the chosen
-        pose (the selected view's fit when no fit succeeded)."""
+        first; ``coarse``: no refinement); the result keeps the correspondence fit the chosen pose
+        came from, with the chosen pose (the selected view's fit when no fit succeeded)."""
         cfg = self.config
-        outcome = verify(cfg.verify.mode, [FittedView(f.view, f.status, f.T_cam_from_cad) for f in fits],
+        vcfg = cfg.verify.replace(render=cfg.verify.render.replace(refine_top=0)) if coarse else cfg.verify
+        outcome = verify(vcfg.mode, [FittedView(f.view, f.status, f.T_cam_from_cad) for f in fits],
                          observation=inst.obs, X_obs_cam=inst.lifted.X_cam, mesh=inst.mesh,
-                         surface_cad=inst.pool.surface_cad, cfg=cfg.verify,
-                         scale_bounds=(cfg.ransac.min_scale, cfg.ransac.max_scale, cfg.ransac.max_aspect))
+                         surface_cad=inst.pool.surface_cad, cfg=vcfg,
+                         scale_bounds=(cfg.ransac.min_scale, cfg.ransac.max_scale, cfg.ransac.max_aspect),
+                         target=inst.target)
         inst.timer.lap("verify")
         if outcome is None or outcome.view is None:
             return self._result(inst, fits[0], verification=outcome)

@@ -26,7 +26,7 @@ from typing import Any
 
 # Every module of the package that defines numba kernels (tests/test_startup.py checks the list).
 KERNEL_MODULES = ("sufleca.geometry.procrustes", "sufleca.matching.matchers", "sufleca.matching.consistency",
-                  "sufleca.matching.clique", "sufleca.robust.ransac")
+                  "sufleca.matching.clique", "sufleca.robust.ransac", "sufleca.verification.icp")
 
 # The alignment settings whose paths reach every kernel: the default first.
 WARMUP_CONFIGS: tuple[Mapping[str, Any], ...] = (

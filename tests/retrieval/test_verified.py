@@ -108,3 +108,40 @@ def test_candidate_times_are_each_their_own(case):
     assert all(o > 0 for o in own)
     assert shared + sum(own) <= wall + 1.0  # a running total would count the first candidate three times
     assert shared + sum(own) > 0.5 * wall
+
+
+def test_coarse_to_fine_verifies_only_the_best_candidates_in_full(case):
+    """``verify.refine_candidates`` = 2 of 3: every candidate's selected view is fitted and its turns
+    compared; the best two by that are fitted on every view and refined, exactly as without
+    coarse-to-fine; the third keeps its coarse verification. As many as candidates: the full one."""
+    import time
+
+    from sufleca.config import AlignerConfig
+    from sufleca.io import read_depth, read_image, read_mask
+    from sufleca.pipeline import Aligner, candidate_score
+    from sufleca.types import Observation
+
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    obs = Observation(read_image(case / "rgb.png"), read_depth(case / "depth.png"), read_mask(case / "mask.png"), cam)
+    meshes = [case / "lib" / "cabinet" / f"s{s}.ply" for s in (*OTHERS, TRUE)]
+
+    def run(n):
+        aligner = Aligner(AlignerConfig.from_dict({"verify": {"refine_candidates": n}}), pool_cache=case / "pools")
+        return aligner.align_candidates(obs, meshes)
+
+    full, chosen_full = run(0)
+    t = time.perf_counter()
+    c2f, chosen = run(2)
+    wall = (time.perf_counter() - t) * 1e3
+    shared = c2f[0].timings_ms["featurize"]  # each candidate's time is its own, its two passes included
+    assert shared + sum(r.timings_ms["total"] - shared for r in c2f) <= wall + 1.0
+    assert chosen == chosen_full == len(meshes) - 1  # the rendered CAD, last in the list
+    refined = [i for i, (a, b) in enumerate(zip(c2f, full)) if a.verification.to_dict() == b.verification.to_dict()]
+    assert len(refined) == 2 and chosen in refined
+    np.testing.assert_array_equal(c2f[chosen].T_cam_from_cad.matrix(), full[chosen].T_cam_from_cad.matrix())
+    (rest,) = set(range(len(meshes))) - set(refined)  # the coarse pass only: one view's fit and its turns
+    r = c2f[rest].verification
+    assert r.refine_steps == 0 and {h.view for h in r.hypotheses} == {c2f[rest].view}
+    assert all(candidate_score(c2f[rest]) <= candidate_score(c2f[i]) for i in refined)
+    every, _ = run(len(meshes))
+    assert [r.verification.to_dict() for r in every] == [r.verification.to_dict() for r in full]

@@ -2,9 +2,12 @@
 
 The image-only ranking (``search.retrieve``) proposes the ``k`` best CADs; each is aligned to the
 observation (``pipeline.Aligner.align_candidates``: one lifting and featurisation of the
-observation shared by all, each CAD with its own cached render pool), and the CAD whose verified
-fit explains the observation best (``pipeline.candidate_score``: the render-and-compare total) is
-kept. With ``k = 1`` this is exactly retrieval followed by alignment of the top CAD.
+observation shared by all, and one crop, depth tolerance and set of observed points for
+render-and-compare; each CAD with its own cached render pool), and the CAD whose verified fit
+explains the observation best (``pipeline.candidate_score``: the render-and-compare total) is kept.
+Verification is coarse to fine (``verify.refine_candidates``): every candidate's selected view is
+fitted and its turns rendered and compared, and only the best few by that are fitted on their other
+views and refined. With ``k = 1`` this is exactly retrieval followed by alignment of the top CAD.
 """
 
 from __future__ import annotations

@@ -12,13 +12,13 @@ never the other way round.
 """
 
 from .crop import CropView, crop_view
-from .entry import verify
+from .entry import render_target, verify
 from .fits import FittedView
 from .points import PointHypothesis, PointsOutcome, verify_points
 from .refine import refine_pose
 from .scoring import FAILED_SCORE, RenderScore, compare, render_pose, score_pose
-from .stage import Hypothesis, RenderOutcome, verify_render
+from .stage import Hypothesis, RenderOutcome, RenderTarget, verify_render
 
 __all__ = ["FAILED_SCORE", "CropView", "FittedView", "Hypothesis", "PointHypothesis", "PointsOutcome",
-           "RenderOutcome", "RenderScore", "compare", "crop_view", "refine_pose", "render_pose", "score_pose",
-           "verify", "verify_points", "verify_render"]
+           "RenderOutcome", "RenderScore", "RenderTarget", "compare", "crop_view", "refine_pose", "render_pose",
+           "render_target", "score_pose", "verify", "verify_points", "verify_render"]

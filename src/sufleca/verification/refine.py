@@ -7,16 +7,15 @@ from collections.abc import Sequence
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..geometry.camera import lift_pixels, project
-from ..geometry.procrustes import gauss_newton_plane_step
 from ..geometry.sampling import even_subsample
 from ..render.mesh import Mesh
 from ..render.renderer import Renderer, RenderOutput
 from ..robust.ransac import within_scale_bounds
 from ..types import Transform9D
+from . import icp
 from .crop import CropView
 from .scoring import RenderScore, free_space_pixels, score_pose
 
@@ -77,11 +76,10 @@ class VisibleSurface:
 
 @dataclasses.dataclass(frozen=True)
 class ObservedPoints:
-    """The observed points of one view prepared for pairing: ``X`` (N,3) camera frame, their kd-tree
-    and crop pixel (N,2) int (column, row)."""
+    """The observed points of one view prepared for pairing: ``X`` (N,3) camera frame and their crop
+    pixel (N,2) int (column, row)."""
 
     X: np.ndarray
-    tree: cKDTree
     pix: np.ndarray
 
     @classmethod
@@ -91,7 +89,7 @@ class ObservedPoints:
             raise InputError(f"X_obs_cam: expected (N,3), got {X.shape}")
         size = view.camera.width
         uv, _ = project(X, view.camera)  # lifted points: z > 0, inside the crop (it holds the mask)
-        return cls(X, cKDTree(X), np.clip(np.rint(uv).astype(np.int64), 0, size - 1))
+        return cls(X, np.clip(np.rint(uv).astype(np.int64), 0, size - 1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,15 +139,12 @@ def surface_pairs(surf: VisibleSurface, obs: ObservedPoints, T_cam_from_cad: Tra
     X_uncovered = ~surf.covered[obs.pix[:, 1], obs.pix[:, 0]]
     Q = T.apply(P)
     N_T = surf.N @ (T.R @ surf.R_render.T).T  # normals follow the rotation since the render
-    d_om, j = cKDTree(Q).query(X, k=1)
-    d_mo, i = obs.tree.query(Q, k=1)
-    use_o = (d_om <= radius) | X_uncovered
-    use_m = ((d_mo <= radius) & ~surf.free) | surf.free
+    j, use_o, i, use_m = icp.nearest_pairs(Q, X, X_uncovered, surf.free, radius)
     sil = np.concatenate([X_uncovered[use_o], surf.free[use_m]])
     if len(sil) < MIN_PAIRS:
         return None
     p = np.concatenate([P[j[use_o]], P[use_m]])
-    q_m = np.where(surf.free[:, None], surf.Q_free, X[np.minimum(i, len(X) - 1)])
+    q_m = np.where(surf.free[:, None], surf.Q_free, X[i])  # i is -1 where a point does not pair
     q = np.concatenate([X[use_o], q_m[use_m]])
     n = np.concatenate([N_T[j[use_o]], N_T[use_m]])
     return PairSet(p, q, n, np.where(sil, 0.0, 1.0), np.where(sil, silhouette_weight, POINT_REGULARISER))
@@ -163,13 +158,14 @@ def pull_radius(tau: float, reach: float, r: int, rounds: int) -> float:
 def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, *, start_render: RenderOutput | None,
                 view: CropView, X_obs_cam: np.ndarray, tau: float, weights: tuple[float, float, float],
                 rounds: int, icp_steps: int, scale_bounds: tuple[float, float, float], reach: float = 3.0,
-                silhouette_weight: float = SILHOUETTE_PULL, renderer: Renderer | None = None) -> Refinement:
+                silhouette_weight: float = SILHOUETTE_PULL, renderer: Renderer | None = None,
+                observed: ObservedPoints | None = None, min_gain: float = 0.0) -> Refinement:
     """Refine ``T_cam_from_cad`` (rotation, translation, per-axis scale) against the observation.
 
     Each round renders the current pose in ``view.camera`` and takes the CAD-frame points ``P`` and
     camera-frame normals of the pixels it covers (its visible surface, ``visible_surface``), then
-    runs ``icp_steps`` Gauss-Newton steps (``geometry.procrustes.gauss_newton_plane_step``) over two
-    kinds of pairs (``surface_pairs``):
+    runs ``icp_steps`` Gauss-Newton steps (``icp_round``: ``geometry.procrustes.gauss_newton_plane_step``'s
+    step, compiled) over two kinds of pairs (``surface_pairs``):
 
     - surface pairs, point-to-plane: every observed point (X_obs_cam, (N,3) camera frame) with its
       nearest posed visible point, and every posed visible point with its nearest observed point,
@@ -185,9 +181,11 @@ def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, *, 
     The new pose is rendered and scored (``scoring.compare``); it replaces the current one only when
     its score is higher, so the result never scores below ``start``. A round that does not improve,
     a fit outside ``scale_bounds`` = (min scale, max scale, max aspect) or fewer than ``MIN_PAIRS``
-    pairs ends the refinement. Deterministic.
+    pairs ends the refinement, and so does a round that raises the score by less than ``min_gain``
+    (its pose is kept). ``observed``: ``ObservedPoints.of(X_obs_cam, view)`` when the caller
+    has it (several refinements against one observation). Deterministic.
     """
-    obs = ObservedPoints.of(X_obs_cam, view)
+    obs = observed if observed is not None else ObservedPoints.of(X_obs_cam, view)
     best_T, best, out = T_cam_from_cad, start, start_render
     steps = renders = 0
     if len(obs.X) < MIN_PAIRS or out is None or start.failed:
@@ -196,20 +194,29 @@ def refine_pose(mesh: Mesh, T_cam_from_cad: Transform9D, start: RenderScore, *, 
         surf = visible_surface(out, view, tau, best_T.R)
         if surf is None:
             break
-        radius = pull_radius(tau, reach, r, rounds)
-        T = best_T
-        for _ in range(int(icp_steps)):
-            pairs = surface_pairs(surf, obs, T, radius=radius, silhouette_weight=silhouette_weight)
-            if pairs is None:
-                break
-            T = gauss_newton_plane_step(pairs.p, pairs.q, pairs.n, T, plane_weight=pairs.plane_weight,
-                                        point_weight=pairs.point_weight)
+        T = icp_round(surf, obs, best_T, radius=pull_radius(tau, reach, r, rounds), steps=int(icp_steps),
+                      silhouette_weight=silhouette_weight)
         if T is best_T or not np.all(np.isfinite(T.s)) or not within_scale_bounds(T.s, *scale_bounds):
             break
         score, new_out = score_pose(mesh, T, view, tau=tau, weights=weights, renderer=renderer)
         renders += 1
         if new_out is None or not score.score > best.score + 1e-9:
             break
+        gain = score.score - best.score
         best_T, best, out = T, score, new_out
         steps += 1
+        if gain < min_gain:  # the score has stopped rising: another round would hardly pay its render
+            break
     return Refinement(best_T, best, steps, renders)
+
+
+def icp_round(surf: VisibleSurface, obs: ObservedPoints, T_cam_from_cad: Transform9D, *, radius: float, steps: int,
+              silhouette_weight: float = SILHOUETTE_PULL) -> Transform9D:
+    """``steps`` Gauss-Newton steps from ``T_cam_from_cad`` over the pairs of ``surface_pairs``, made
+    again at each step (``geometry.procrustes.gauss_newton_plane_step``'s step), in one compiled call
+    (``icp.icp_round``). Returns ``T_cam_from_cad`` itself when no step moved it (too few pairs, a
+    singular system)."""
+    return icp.icp_round(surf.P, surf.N, surf.free, surf.Q_free, obs.X,
+                         uncovered=~surf.covered[obs.pix[:, 1], obs.pix[:, 0]], T=T_cam_from_cad,
+                         R_render=surf.R_render, radius=radius, steps=steps, silhouette_weight=silhouette_weight,
+                         point_regulariser=POINT_REGULARISER, min_pairs=MIN_PAIRS)

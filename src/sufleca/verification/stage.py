@@ -19,7 +19,7 @@ from ..render.renderer import RenderOutput
 from ..types import Transform9D
 from .crop import CropView
 from .fits import FittedView
-from .refine import refine_pose
+from .refine import ObservedPoints, refine_pose
 from .scoring import RenderScore, score_pose
 
 
@@ -102,14 +102,71 @@ def _weights(cfg: RenderCompareConfig) -> tuple[float, float, float]:
     return cfg.depth_weight, cfg.silhouette_weight, cfg.free_space_weight
 
 
+@dataclasses.dataclass(frozen=True)
+class RenderTarget:
+    """What render-and-compare holds every pose of one observation against, whatever the CAD: the
+    crop ``view``, the depth tolerance ``tau`` (m, ``geometry.verify.agreement_threshold`` of the
+    lifted points) and the refinement's observed points (an even subsample of at most
+    ``max_observed_points``) prepared for pairing (``observed``). Candidate CADs of one instance
+    share it (``entry.render_target``)."""
+
+    view: CropView
+    tau: float
+    observed: ObservedPoints
+
+
+def target_of(view: CropView, X_obs_cam: np.ndarray, cfg: RenderCompareConfig) -> RenderTarget:
+    """The ``RenderTarget`` of lifted points ``X_obs_cam`` (N,3) camera frame seen in ``view``."""
+    X = np.asarray(X_obs_cam, dtype=np.float64)
+    tau = agreement_threshold(X, cfg.tau_rel, cfg.tau_min)
+    return RenderTarget(view, tau, ObservedPoints.of(even_subsample(X, cfg.max_observed_points), view))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Penalty:
+    """What a hypothesis's total loses: anisotropy, tilt, and the margin of a turned pose (the
+    correspondence fit's own orientation is preferred)."""
+
+    cfg: RenderCompareConfig
+    up_cad: np.ndarray
+    up_cam: np.ndarray | None
+
+    def __call__(self, T: Transform9D, turned: bool) -> tuple[float, float | None]:
+        """The penalty of pose ``T`` and its tilt (None without ``up_cam``)."""
+        cfg = self.cfg
+        tilt = None if self.up_cam is None else tilt_deg(T, self.up_cad, self.up_cam)
+        return (cfg.anisotropy_weight * anisotropy(T.s) + (0.0 if tilt is None else cfg.tilt_weight * tilt / 90.0)
+                + (cfg.turn_margin if turned else 0.0)), tilt
+
+
+def _hypotheses(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], target: RenderTarget, cfg: RenderCompareConfig,
+                penalty: _Penalty) -> list[Hypothesis]:
+    """Every fit (and, with ``up_cam``, its upright tilt) turned, rendered and scored."""
+    lo, hi = mesh.bounds
+    up_cam = penalty.up_cam
+    bases = [(v, T, False) for v, T in fits]
+    if up_cam is not None:
+        bases += [(v, upright_pose(T, mesh.up, up_cam, (lo + hi) / 2), True) for v, T in fits
+                  if tilt_deg(T, mesh.up, up_cam) > 1.0]
+    hyps: list[Hypothesis] = []
+    for v, T, upright in bases:
+        for k in range(0, 4, 4 // cfg.turns):
+            Tk = turned_pose(T, k, lo_cad=lo, hi_cad=hi, up_cad=mesh.up)
+            sc, out = score_pose(mesh, Tk, target.view, tau=target.tau, weights=_weights(cfg))
+            pen, tilt = penalty(Tk, k != 0)
+            hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
+    return hyps
+
+
 def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: CropView, *, X_obs_cam: np.ndarray,
                   cfg: RenderCompareConfig, scale_bounds: tuple[float, float, float],
-                  up_cam: np.ndarray | None = None) -> RenderOutcome | None:
+                  up_cam: np.ndarray | None = None, target: RenderTarget | None = None) -> RenderOutcome | None:
     """Choose among the turned correspondence fits by render-and-compare, refine the best few.
 
     fits: (pool view, ``T_cam_from_cad``) of each successful fit, best-ranked view first; view: the
     observation's ``CropView``; X_obs_cam: (N,3) lifted points, camera frame; scale_bounds: (min
-    scale, max scale, max aspect) a refined pose must keep. Every fit is
+    scale, max scale, max aspect) a refined pose must keep; target: ``target_of(view, X_obs_cam,
+    cfg)`` when the caller has it (candidate CADs of one observation). Every fit is
     turned by ``k * 360 / cfg.turns`` degrees about ``mesh.up`` (``geometry.verify.turned_pose``),
     rendered and scored (``scoring``); the ``cfg.refine_top`` best by total score with distinct
     scores (turns of a symmetric shape render alike) are refined (``refine.refine_pose``) and the
@@ -120,31 +177,9 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
     """
     if not fits:
         return None
-    X = np.asarray(X_obs_cam, dtype=np.float64)
-    tau = agreement_threshold(X, cfg.tau_rel, cfg.tau_min)
-    X_ref = even_subsample(X, cfg.max_observed_points)
-    weights = _weights(cfg)
-    lo, hi = mesh.bounds
-    step = 4 // cfg.turns
-    hyps: list[Hypothesis] = []
-
-    def penalty(T: Transform9D, turned: bool) -> tuple[float, float | None]:
-        """What a hypothesis's total loses: anisotropy, tilt, and the margin of a turned pose (the
-        correspondence fit's own orientation is preferred); and its tilt (None without up_cam)."""
-        tilt = None if up_cam is None else tilt_deg(T, mesh.up, up_cam)
-        return (cfg.anisotropy_weight * anisotropy(T.s) + (0.0 if tilt is None else cfg.tilt_weight * tilt / 90.0)
-                + (cfg.turn_margin if turned else 0.0)), tilt
-
-    bases = [(v, T, False) for v, T in fits]
-    if up_cam is not None:
-        bases += [(v, upright_pose(T, mesh.up, up_cam, (lo + hi) / 2), True) for v, T in fits
-                  if tilt_deg(T, mesh.up, up_cam) > 1.0]
-    for v, T, upright in bases:
-        for k in range(0, 4, step):
-            Tk = turned_pose(T, k, lo_cad=lo, hi_cad=hi, up_cad=mesh.up)
-            sc, out = score_pose(mesh, Tk, view, tau=tau, weights=weights)
-            pen, tilt = penalty(Tk, k != 0)
-            hyps.append(Hypothesis(int(v), 90 * k, Tk, sc, sc.score - pen, upright, tilt, out))
+    target = target if target is not None else target_of(view, X_obs_cam, cfg)
+    penalty = _Penalty(cfg, mesh.up, up_cam)
+    hyps = _hypotheses(mesh, fits, target, cfg, penalty)
     n_renders = len(hyps)
     order = sorted(range(len(hyps)), key=lambda i: (-hyps[i].total, i))  # stable: earlier wins ties
     best_i = order[0]
@@ -160,9 +195,10 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
             if h.score.failed or any(abs(h.total - t) < 1e-6 for t in refined):
                 continue
             refined.append(h.total)
-            ref = refine_pose(mesh, h.T_cam_from_cad, h.score, start_render=h.render, view=view, X_obs_cam=X_ref,
-                              tau=tau, weights=weights, rounds=cfg.refine_rounds, icp_steps=cfg.icp_steps,
-                              scale_bounds=scale_bounds)
+            ref = refine_pose(mesh, h.T_cam_from_cad, h.score, start_render=h.render, view=target.view,
+                              X_obs_cam=target.observed.X, tau=target.tau, weights=_weights(cfg),
+                              rounds=cfg.refine_rounds, icp_steps=cfg.icp_steps, scale_bounds=scale_bounds,
+                              observed=target.observed, min_gain=cfg.refine_min_gain)
             n_renders += ref.renders
             total = ref.score.score - penalty(ref.T_cam_from_cad, h.turn_deg != 0)[0]
             if total > best_total + 1e-9:
@@ -170,5 +206,5 @@ def verify_render(mesh: Mesh, fits: Sequence[tuple[int, Transform9D]], view: Cro
     confident = (not best_score.failed and best_score.depth_agreement >= cfg.confident_depth
                  and best_score.free_space <= cfg.confident_free_space)
     kept = tuple(dataclasses.replace(h, render=None) for h in hyps)
-    return RenderOutcome(kept[best_i], best_T, best_score, best_total, best_steps, n_renders, tau,
+    return RenderOutcome(kept[best_i], best_T, best_score, best_total, best_steps, n_renders, target.tau,
                          confident, kept, None if up_cam is None else np.asarray(up_cam, dtype=np.float64))
