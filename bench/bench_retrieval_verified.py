@@ -19,6 +19,22 @@ choice would reach); inst_acc: alignment accuracy (%, 20 cm / 20 deg / 20 %, sym
 against the annotation; median_ms: retrieval + alignment of K candidates per instance, render pools
 excluded (built once per CAD, offline). Prints a table, writes bench/results/retrieval_verified.json
 (one entry per split name; an existing file's other splits are kept).
+
+``--exclude-true-cad`` (what a user whose library lacks the object's own CAD gets; issue #27)::
+
+    .venv/bin/python bench/bench_retrieval_verified.py --split mono_excluded=../datasets/test --ks 1,3,5,8 \
+        --frames 60 --exclude-true-cad
+
+adds, per instance, the same retrieval and verification from the index without the instance's own CAD
+(``index_without``: the index's arrays less that CAD's templates, so the coarse search and its
+widening run exactly as on a library built without it), once category-gated (as above) and once
+over the whole library (no gate). The entry gets ``exclude_true_cad: true`` and
+``true_cad_excluded`` {K: {inst_acc, inst_acc_no_category, top1_same_category}} for every K and, at
+the largest K, the headline ``inst_acc`` (gated), ``inst_acc_no_category``,
+``top1_same_category`` (without the gate: the chosen CAD is of the instance's category; with the
+gate it is so by construction), ``inst_acc_true_cad_in_library`` (the same run's verified accuracy
+with the full library) and ``inst_acc_true_cad`` (the true CAD given). Times are not reported for it
+(candidates already aligned for the instance are reused).
 """
 
 from __future__ import annotations
@@ -39,6 +55,7 @@ from sufleca.eval.errors import AccuracyConfig, pose_errors
 from sufleca.models.registry import load_featurizer
 from sufleca.pipeline import Aligner, candidate_score
 from sufleca.retrieval import CadSource, build_index, retrieve
+from sufleca.retrieval.index import RetrievalIndex
 from sufleca.retrieval.head import retrieval_featurizer
 from sufleca.types import AlignmentResult, Observation
 from sufleca.verification import RenderOutcome
@@ -73,7 +90,72 @@ def dump_rows(rows: list[dict], path: Path) -> None:
                                 "gt_cad_correct": r["gt_correct"]}, default=float) + "\n")
 
 
-def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dump: Path | None = None) -> dict:
+def index_without(index: RetrievalIndex, cad_id: str) -> RetrievalIndex:
+    """The index of the same library less the CAD ``cad_id``: its templates dropped, the other CADs'
+    rows renumbered, the patches shared; every partition's ANN index built again from what is left."""
+    rows = [i for i, c in enumerate(index.cads) if c.cad_id == cad_id]
+    if len(rows) != 1:
+        raise SystemExit(f"index_without: {len(rows)} CADs named {cad_id!r}")
+    drop = rows[0]
+    keep = index.template_cad != drop
+    tc = index.template_cad[keep]
+    return RetrievalIndex(meta=index.meta, cads=[c for i, c in enumerate(index.cads) if i != drop],
+                          pooled=index.pooled[keep], template_cad=np.where(tc > drop, tc - 1, tc),
+                          template_view=index.template_view[keep], patch_start=index.patch_start[keep],
+                          patch_count=index.patch_count[keep], patches=index.patches)
+
+
+def excluded_candidates(frame, mask, obs, o, *, index, feat, aligner, ds, root, kmax, known) -> dict:
+    """The verified-retrieval candidates of one instance from the library without its own CAD:
+    {"category": ..., "none": ...} (gated, no gate), each {cands, cats, scores, poses}. ``known``
+    {cad_id: AlignmentResult} holds the instance's candidates already aligned and gets the new ones."""
+    lib = index_without(index, Path(o.mesh_file).stem)
+    out = {}
+    for gate in ("category", "none"):
+        gated = gate == "category"
+        # a category whose only CAD is the true one has no candidate left: the instance is wrong
+        hits = ([] if gated and o.category not in lib.categories else
+                retrieve(frame.rgb, mask, lib, featurizer=feat, category=o.category if gated else None, top=kmax))
+        todo = [h for h in hits if h.cad_id not in known]
+        if todo:
+            res, _ = aligner.align_candidates(obs, [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix())
+                                                    for h in todo])
+            known.update({h.cad_id: r for h, r in zip(todo, res)})
+        out[gate] = {"cands": [h.cad_id for h in hits], "cats": [h.category for h in hits],
+                     "scores": [candidate_score(known[h.cad_id]) for h in hits],
+                     "poses": [known[h.cad_id].T_cam_from_cad if known[h.cad_id].ok else None for h in hits]}
+    return out
+
+
+def _choose(scores: list, k: int) -> int:
+    """The chosen candidate among the first k: the best verified score (ties: the better rank)."""
+    sc = scores[:k]
+    return int(np.argmax(sc)) if sc and np.isfinite(max(sc)) else 0
+
+
+def excluded_summary(rows: list[dict], ks: list[int], accuracy, *, in_library: dict, gt_cad: float) -> dict:
+    """The ``true_cad_excluded`` block of a split (module doc)."""
+    out: dict = {}
+    for k in ks:
+        e = {}
+        for gate, key in (("category", "inst_acc"), ("none", "inst_acc_no_category")):
+            picks = [_choose(r["excluded"][gate]["scores"], k) for r in rows]
+            e[key] = accuracy([r["excluded"][gate]["poses"][j] if r["excluded"][gate]["poses"] else None
+                               for r, j in zip(rows, picks)])
+            if gate == "none":
+                e["top1_same_category"] = round(float(np.mean(
+                    [bool(r["excluded"][gate]["cats"]) and r["excluded"][gate]["cats"][j] == r["category"]
+                     for r, j in zip(rows, picks)])), 4)
+        out[str(k)] = e
+    top = out[str(max(ks))]
+    return {"k": max(ks), "inst_acc": top["inst_acc"], "inst_acc_no_category": top["inst_acc_no_category"],
+            "top1_same_category": top["top1_same_category"],
+            "inst_acc_true_cad_in_library": in_library[str(max(ks))]["inst_acc"], "inst_acc_true_cad": gt_cad,
+            "per_k": out}
+
+
+def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dump: Path | None = None,
+              exclude: bool = False) -> dict:
     root = root.resolve()
     ds = FrameDataset(root)
     cats: dict[str, str] = {}
@@ -103,6 +185,11 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
             meshes = [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix()) for h in hits]
             results, _ = aligner.align_candidates(obs, meshes)
             gt_res = aligner.align(obs, ds.load_mesh(o.mesh_file))
+            excluded = None
+            if exclude:
+                excluded = excluded_candidates(frame, mask, obs, o, index=index, feat=feat, aligner=aligner, ds=ds,
+                                               root=root, kmax=kmax,
+                                               known={h.cad_id: r for h, r in zip(hits, results)})
             totals = [r.timings_ms.get("total", 0.0) for r in results]
             # every candidate's total includes the shared lifting + featurisation once
             shared = results[0].timings_ms.get("featurize", 0.0) if results else 0.0
@@ -113,7 +200,8 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
                          "cands": [h.cad_id for h in hits], "scores": [candidate_score(r) for r in results],
                          "poses": [r.T_cam_from_cad if r.ok else None for r in results],
                          "gt_pose": gt_res.T_cam_from_cad if gt_res.ok else None,
-                         "t_ret": t_ret, "shared": shared, "own": own})
+                         "t_ret": t_ret, "shared": shared, "own": own,
+                         **({"excluded": excluded, "category": o.category} if exclude else {})})
     acc = AccuracyConfig()
 
     def accuracy(poses):
@@ -137,6 +225,10 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
         if k == 1:
             out["image_only"] = {"top1_same_category": entry["top1_same_category"], "inst_acc": entry["inst_acc"]}
     out["gt_cad"] = {"inst_acc": accuracy([r["gt_pose"] for r in rows])}
+    if exclude:
+        out["exclude_true_cad"] = True
+        out["true_cad_excluded"] = excluded_summary(rows, ks, accuracy, in_library=out["verified"],
+                                                    gt_cad=out["gt_cad"]["inst_acc"])
     if dump is not None:
         gt_ok = pose_errors([r["gt_pose"] for r in rows], [r["gt"] for r in rows], [r["sym"] for r in rows],
                             acc).correct(acc)
@@ -157,6 +249,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "retrieval_verified.json"))
     ap.add_argument("--dump", default=None, metavar="DIR", help="also write DIR/<split>.jsonl: every candidate's "
                     "scores and correctness")
+    ap.add_argument("--exclude-true-cad", action="store_true", help="also retrieve and verify from the library "
+                    "without each instance's own CAD (module doc)")
     args = ap.parse_args()
     ks = sorted({int(k) for k in args.ks.split(",")} | {1})
     path = Path(args.out)
@@ -168,9 +262,10 @@ def main() -> None:
             if args.dump:
                 Path(args.dump).mkdir(parents=True, exist_ok=True)
                 dump = Path(args.dump) / f"{name}.jsonl"
-            res = run_split(name, Path(d), ks, args.frames, Path(tmp), dump)
+            res = run_split(name, Path(d), ks, args.frames, Path(tmp), dump, exclude=args.exclude_true_cad)
             res["command"] = (f"python bench/bench_retrieval_verified.py --split {name}=../datasets/{Path(d).name} "
-                              f"--ks {args.ks} --frames {args.frames}")
+                              f"--ks {args.ks} --frames {args.frames}"
+                              + (" --exclude-true-cad" if args.exclude_true_cad else ""))
             result[name] = res
             print(f"\n{name}: {res['n_instances']} instances, {res['n_cads']} CADs (chance top-1 among the "
                   f"category {res['chance_top1']:.3f}); true CAD: inst_acc {res['gt_cad']['inst_acc']:.1f} %")
@@ -181,6 +276,13 @@ def main() -> None:
                 ratio = e["top1_same_category"] / base if base else float("nan")
                 print(f"{k:>3} {e['top1_same_category']:>14.3f} {e['true_cad_in_top_k']:>14.3f} {e['inst_acc']:>11.1f} "
                       f"{ratio:>13.2f} {e['median_ms']:>10.0f}")
+            if args.exclude_true_cad:
+                x = res["true_cad_excluded"]
+                print(f"true CAD left out of the library: {'K':>3} {'inst_acc %':>11} {'no category %':>14} "
+                      f"{'chosen CAD same category (no gate)':>35}")
+                for k, e in x["per_k"].items():
+                    print(f"{'':33} {k:>3} {e['inst_acc']:>11.1f} {e['inst_acc_no_category']:>14.1f} "
+                          f"{e['top1_same_category']:>35.3f}")
             path.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {path}")
 

@@ -21,6 +21,10 @@ The splits (paths relative to the repository root, as the README makes them)::
 Each (split, variant) alignment export is cached under ``--work`` (reused when its config hash
 matches), so a rerun only aligns what changed. The baseline of every ratio is ``paper``, run in the
 same process.
+
+The same three splits with inexact CADs (every CAD another instance of its category), against these
+exact-CAD figures and the ceiling of a perfect fit of the substitute CAD: ``bench/bench_inexact.py``
+(``bench/results/inexact.json``; it reuses this script's exact exports from ``--work``).
 """
 
 from __future__ import annotations
