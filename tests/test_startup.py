@@ -23,13 +23,15 @@ SRC = Path(__file__).resolve().parent.parent / "src"
 
 # Loaded by no step of `sufleca align --cad` (measured with bench/bench_startup.py and
 # `python -X importtime`). What it does load it uses: torch (the feature model), numba (the
-# kernels), trimesh (reads the CAD, writes scene.glb; trimesh's own import pulls in scipy.optimize,
-# scipy.sparse and networkx), scipy.spatial (k-d trees of the verification), scipy.ndimage
-# (the overlay's outlines, the refinement), PIL, moderngl, torch_quickfps.
+# kernels), scipy.spatial (k-d trees of the verification), scipy.ndimage (the overlay's outlines,
+# the refinement), PIL, moderngl, torch_quickfps. Not trimesh (0.5-1.4 s with the scipy.optimize,
+# scipy.sparse and networkx it pulls in): a .ply or .obj CAD is read by render/mesh_readers.py and
+# scene.glb is written by viz.py; only other formats, textured or odd files import it.
 NOT_FOR_ALIGN = ("sufleca.eval", "sufleca.retrieval", "sufleca.view", "sufleca.train", "sufleca.data",
                  "sufleca.fusion", "sufleca.predict", "sufleca.demo", "sufleca.parallel", "sufleca.warmup",
                  *(f"sufleca.cli.{c}" for c in COMMAND_MODULES if c != "align"),
-                 "viser", "open3d", "matplotlib", "sklearn", "transformers", "ray", "pandas", "cv2", "torchvision")
+                 "viser", "open3d", "matplotlib", "sklearn", "transformers", "ray", "pandas", "cv2", "torchvision",
+                 "trimesh", "networkx")
 # Not even loaded to build the command's parser (`sufleca align --help`, a misspelt option).
 NOT_FOR_PARSING = ("torch", "numba", "scipy", "trimesh", "PIL", "moderngl", "torch_quickfps", "sufleca.io",
                    "sufleca.pipeline", "sufleca.models", "sufleca.render", "sufleca.outputs", "sufleca.viz",
@@ -72,6 +74,40 @@ def test_every_kernel_is_cached_on_disk():
     found = kernels()
     assert len(found) >= len(KERNEL_MODULES)
     assert [name for name, d in found.items() if d.stats.cache_path is None] == []
+
+
+# A fresh process reads a .ply and an .obj CAD (binary and ascii, with and without colours) and
+# writes a scene.glb as `sufleca align` does; prints the modules it then holds.
+CAD_CHILD = """
+import sys
+import numpy as np
+from sufleca.render.mesh import load_mesh
+from sufleca.types import Transform9D
+from sufleca.viz import export_scene
+meshes = [load_mesh(p) for p in sys.argv[2:]]
+assert export_scene(sys.argv[1], np.ones((4, 3)), [(m, Transform9D.identity()) for m in meshes])
+print("\\n".join(sys.modules))
+"""
+
+
+def test_reading_the_cad_and_writing_the_scene_loads_no_trimesh(tmp_path):
+    import trimesh
+
+    from sufleca.data.procedural import make_object
+    from sufleca.render.mesh import Mesh, save_mesh
+
+    mesh = make_object("chair", 5).mesh
+    plain = Mesh(mesh.vertices, mesh.faces)
+    for m, stem in ((mesh, "colored"), (plain, "plain")):
+        save_mesh(m, tmp_path / f"{stem}.ply")
+        save_mesh(m, tmp_path / f"{stem}.obj")
+        tm = trimesh.Trimesh(m.vertices, m.faces, vertex_colors=m.vertex_colors, process=False)
+        (tmp_path / f"{stem}_ascii.ply").write_bytes(tm.export(file_type="ply", encoding="ascii"))
+    cads = sorted(str(p) for p in tmp_path.iterdir())
+    res = fresh_python(CAD_CHILD, str(tmp_path / "scene.glb"), *cads)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "scene.glb").read_bytes()[:4] == b"glTF"
+    assert loaded_from(res.stdout.split(), ("trimesh", "networkx")) == []
 
 
 def test_parsing_align_loads_no_heavy_module():
@@ -158,7 +194,7 @@ def test_a_second_warmup_compiles_nothing(align_run):
 @pytest.mark.slow
 def test_align_loads_only_what_it_uses(align_run):
     modules = align_run["modules"]
-    assert {"sufleca.pipeline", "sufleca.outputs", "torch", "numba", "trimesh"} <= set(modules)  # it did align
+    assert {"sufleca.pipeline", "sufleca.outputs", "torch", "numba"} <= set(modules)  # it did align
     assert loaded_from(modules, NOT_FOR_ALIGN) == []
 
 

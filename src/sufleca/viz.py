@@ -2,13 +2,15 @@
 
 ``overlay`` draws each aligned CAD over the photo as a filled translucent silhouette with an
 outline (rendered with the project renderer at the photo's intrinsics). ``export_scene`` writes
-the lifted target points and the aligned CADs into one .glb; the OpenCV camera frame (y down,
-z forward) is turned into glTF's (y up, z backward) by a 180° rotation about x, so the scene opens
-upright in any glTF viewer.
+the lifted target points and the aligned CADs into one .glb, natively (no trimesh import); the
+OpenCV camera frame (y down, z forward) is turned into glTF's (y up, z backward) by a 180° rotation
+about x, so the scene opens upright in any glTF viewer.
 """
 
 from __future__ import annotations
 
+import json
+import struct
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -87,28 +89,88 @@ def save_png(path: str | Path, image: np.ndarray) -> None:
     Image.fromarray(np.asarray(image, dtype=np.uint8)).save(str(path))
 
 
+# glTF 2.0 constants: accessor component types, primitive modes, buffer-view targets.
+_GL_UNSIGNED_BYTE, _GL_UNSIGNED_INT, _GL_FLOAT = 5121, 5125, 5126
+_GL_POINTS, _GL_TRIANGLES = 0, 4
+_GL_ARRAY_BUFFER, _GL_ELEMENT_ARRAY_BUFFER = 34962, 34963
+_GLB_MAGIC, _GLB_JSON, _GLB_BIN = 0x46546C67, 0x4E4F534A, 0x004E4942  # "glTF", "JSON", "BIN\0"
+
+
+class _GlbBuffer:
+    """The binary chunk of a .glb being built: buffer views (each 4-byte aligned) and accessors."""
+
+    def __init__(self) -> None:
+        self.blobs: list[bytes] = []
+        self.size = 0
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, kind: str, target: int, *, normalized: bool = False) -> int:
+        """Append ``array`` ((N,) or (N,k); float32, uint8 or uint32) as an accessor of glTF ``kind``
+        ("SCALAR", "VEC3", "VEC4"); returns its index. Every accessor carries its min and max."""
+        component = {np.float32: _GL_FLOAT, np.uint8: _GL_UNSIGNED_BYTE, np.uint32: _GL_UNSIGNED_INT}[array.dtype.type]
+        blob = np.ascontiguousarray(array).astype(array.dtype.newbyteorder("<"), copy=False).tobytes()
+        self.views.append({"buffer": 0, "byteOffset": self.size, "byteLength": len(blob), "target": target})
+        padded = blob + b"\0" * (-len(blob) % 4)
+        self.blobs.append(padded)
+        self.size += len(padded)
+        rows = array.reshape(len(array), -1)
+        accessor = {"bufferView": len(self.views) - 1, "componentType": component, "count": len(array), "type": kind,
+                    "min": rows.min(0).tolist(), "max": rows.max(0).tolist()}
+        if normalized:
+            accessor["normalized"] = True
+        self.accessors.append(accessor)
+        return len(self.accessors) - 1
+
+
+def _glb_bytes(primitives: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]]) -> bytes:
+    """A glTF 2.0 binary of one node and mesh per (name, positions (N,3) float, colours (N,4) uint8
+    RGBA, faces (F,3) int | None: a POINTS primitive) in the glTF frame; the points get an unlit-looking
+    white material, as trimesh wrote them."""
+    buf = _GlbBuffer()
+    meshes = []
+    for name, positions, colors, faces in primitives:
+        attributes = {"POSITION": buf.add(np.asarray(positions, np.float32), "VEC3", _GL_ARRAY_BUFFER),
+                      "COLOR_0": buf.add(np.asarray(colors, np.uint8), "VEC4", _GL_ARRAY_BUFFER, normalized=True)}
+        primitive: dict = {"attributes": attributes, "mode": _GL_POINTS if faces is None else _GL_TRIANGLES}
+        if faces is None:
+            primitive["material"] = 0
+        else:
+            primitive["indices"] = buf.add(np.asarray(faces, np.uint32).reshape(-1), "SCALAR", _GL_ELEMENT_ARRAY_BUFFER)
+        meshes.append({"name": name, "primitives": [primitive]})
+    gltf = {"asset": {"version": "2.0", "generator": "sufleca"}, "scene": 0,
+            "scenes": [{"nodes": list(range(len(meshes)))}],
+            "nodes": [{"name": m["name"], "mesh": i} for i, m in enumerate(meshes)], "meshes": meshes,
+            "materials": [{"pbrMetallicRoughness": {"baseColorFactor": [1, 1, 1, 1], "metallicFactor": 0,
+                                                    "roughnessFactor": 0}}],
+            "accessors": buf.accessors, "bufferViews": buf.views, "buffers": [{"byteLength": buf.size}]}
+    text = json.dumps(gltf, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    body = b"".join(buf.blobs)
+    chunks = struct.pack("<II", len(text), _GLB_JSON) + text + struct.pack("<II", len(body), _GLB_BIN) + body
+    return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+
+
 def export_scene(path: str | Path, points_cam: np.ndarray | None, objects: Sequence[tuple[Mesh, Transform9D]],
                  point_colors: np.ndarray | None = None) -> bool:
-    """Write a .glb with the target points (N,3) camera frame and each mesh posed by T_cam_from_cad.
+    """Write a .glb with the target points (N,3) camera frame (``point_colors`` (N,3) uint8, grey
+    without) and each mesh posed by T_cam_from_cad in its palette colour; nodes ``target_points``
+    and ``cad_{i}_{mesh.name}``, in the glTF frame (``_CV_TO_GL``). Written natively (no trimesh).
 
     Returns False, writing nothing, when there are neither points nor objects (glTF cannot hold an
     empty scene)."""
-    import trimesh
-
-    scene = trimesh.Scene()
+    primitives = []
     if points_cam is not None and len(points_cam):
         pts = np.asarray(points_cam, dtype=np.float64) @ _CV_TO_GL.T
         cols = (np.asarray(point_colors, dtype=np.uint8) if point_colors is not None
                 else np.tile(np.array([[200, 200, 200]], np.uint8), (len(pts), 1)))
         cols = np.concatenate([cols, np.full((len(cols), 1), 255, np.uint8)], axis=1)
-        scene.add_geometry(trimesh.PointCloud(pts, colors=cols), geom_name="target_points")
+        primitives.append(("target_points", pts, cols, None))
     for i, (mesh, T) in enumerate(objects):
         verts = T.apply(mesh.vertices) @ _CV_TO_GL.T
         col = np.append(PALETTE[i % len(PALETTE)], 255).astype(np.uint8)
-        tm = trimesh.Trimesh(verts, mesh.faces, process=False,
-                             vertex_colors=np.tile(col, (len(verts), 1)))
-        scene.add_geometry(tm, geom_name=f"cad_{i}_{mesh.name}")
-    if not scene.geometry:
+        primitives.append((f"cad_{i}_{mesh.name}", verts, np.tile(col, (len(verts), 1)), mesh.faces))
+    if not primitives:
         return False
-    scene.export(str(path))
+    Path(path).write_bytes(_glb_bytes(primitives))
     return True

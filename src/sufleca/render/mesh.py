@@ -9,7 +9,9 @@ corner of the image, so texel row ``(1 - v) * h`` of ``texture`` (row 0 = the im
 is sampled. glTF stores ``v`` downwards; trimesh flips it on load (and back on export), so a
 ``Mesh`` from any format uses the same convention and the renderer samples ``(u, 1 - v)``.
 
-``load_mesh`` reads .obj (+ .mtl and textures), .ply, .off, .stl, .glb and .gltf through trimesh.
+``load_mesh`` reads .obj (+ .mtl and textures), .ply, .off, .stl, .glb and .gltf through trimesh;
+common .ply and .obj files (no texture, no material) are read by ``mesh_readers`` into the same
+arrays without importing trimesh (0.5-1.4 s of a one-shot command's start-up).
 A scene (glTF nodes, multi-object OBJ) is flattened: each part's node transform is applied and the
 parts are concatenated. Colour sources are merged into one:
 
@@ -448,7 +450,57 @@ def _degenerate(mesh: Mesh) -> bool:
     return not bool(np.any(twice_area > 1e-12 * float(np.ptp(V, axis=0).max()) ** 2))
 
 
-def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = None) -> Mesh:
+def _read_bytes(path: Path) -> bytes:
+    """The bytes of the mesh file ``path``; a one-line ``InputError`` when it cannot be read."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"mesh file {str(path)!r}: cannot be read ({type(exc).__name__}: {exc.strerror})") from None
+
+
+def _trimesh_parts(path: Path, ext: str, obj_data: bytes | None) -> list[_Part]:
+    """The parts of the mesh file ``path`` read by trimesh; ``obj_data``: an OBJ's text with its
+    relative indices made absolute (read instead of the file, its .mtl and textures beside it)."""
+    from io import BytesIO
+
+    import trimesh
+
+    source: Any = str(path)
+    options: dict[str, Any] = {}
+    if obj_data is not None:
+        source = BytesIO(obj_data)
+        options = {"file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(str(path))}
+    try:
+        loaded = trimesh.load(source, process=False, **options)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many unrelated types for malformed files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise InputError(f"mesh file {str(path)!r}: cannot be read as {ext[1:]} ({type(exc).__name__}: {first})") \
+            from None
+    placed: list[tuple[Any, np.ndarray]] = []
+    if isinstance(loaded, trimesh.Scene):
+        for node in loaded.graph.nodes_geometry:
+            transform, geom_name = loaded.graph[node]
+            placed.append((loaded.geometry.get(geom_name), np.asarray(transform, dtype=np.float64)))
+    elif isinstance(loaded, trimesh.Trimesh):
+        placed.append((loaded, np.eye(4)))
+    parts = [_part_from_trimesh(geom, T) for geom, T in placed if isinstance(geom, trimesh.Trimesh)]
+    return [part for part in parts if part is not None]
+
+
+def _native_parts(path: Path, ext: str, data: bytes) -> list[_Part] | None:
+    """The one part of a .ply or .obj file (``data``, an OBJ's relative indices made absolute) read
+    without trimesh (``mesh_readers``); None for a file the native readers leave to trimesh."""
+    from .mesh_readers import read_obj, read_ply
+
+    arrays = (read_ply if ext == ".ply" else read_obj)(data, str(path))
+    if arrays is None:
+        return None
+    # + 0.0 turns -0.0 into 0.0, as the node transform does on the trimesh path (same mesh_hash)
+    return [_Part(arrays.vertices + 0.0, arrays.faces, colors=arrays.colors)]
+
+
+def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = None, *,
+              native: bool = True) -> Mesh:
     """Read a triangle mesh (.obj, .ply, .off, .stl, .glb, .gltf) into a ``Mesh`` in its own frame.
 
     Scene node transforms are applied and parts concatenated; textures and colours are kept as the
@@ -456,12 +508,10 @@ def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = N
     mesh files; glTF and ShapeNet use "+y"); ``name`` defaults to the file stem. Raises a one-line
     ``InputError`` naming the file when it is missing, empty, unreadable, holds no triangles or only
     degenerate (zero-area) ones. An OBJ's relative (negative) indices count back from their own line,
-    as the OBJ specification says (``_obj_absolute_indices``).
+    as the OBJ specification says (``_obj_absolute_indices``). Common .ply and .obj files are read
+    without importing trimesh, into the same arrays (``mesh_readers``); ``native=False`` reads every
+    file through trimesh (the reference those readers are tested against).
     """
-    from io import BytesIO
-
-    import trimesh
-
     p = Path(path)
     if up_axis not in UP_AXES:
         raise InputError(f"up_axis {up_axis!r} not in {sorted(UP_AXES)}")
@@ -469,35 +519,15 @@ def load_mesh(path: str | os.PathLike, up_axis: str = "+y", name: str | None = N
     if ext not in MESH_FORMATS:
         raise InputError(f"mesh file {str(p)!r}: unsupported extension {ext!r}; use one of {MESH_FORMATS}")
     _check_file(p)
-    source: Any = str(p)
-    options: dict[str, Any] = {}
-    if ext == ".obj":
-        try:
-            data = p.read_bytes()
-        except OSError as exc:
-            raise InputError(f"mesh file {str(p)!r}: cannot be read ({type(exc).__name__}: {exc.strerror})") from None
-        if _OBJ_RELATIVE_INDEX.search(b"\n" + data) is not None:  # rewritten; the resolver finds .mtl, textures
-            source = BytesIO(_obj_absolute_indices(data, str(p)))
-            options = {"file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(str(p))}
-    try:
-        loaded = trimesh.load(source, process=False, **options)
-    except Exception as exc:  # noqa: BLE001 - trimesh raises many unrelated types for malformed files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise InputError(f"mesh file {str(p)!r}: cannot be read as {ext[1:]} ({type(exc).__name__}: {first})") \
-            from None
-    parts: list[_Part] = []
-    if isinstance(loaded, trimesh.Scene):
-        for node in loaded.graph.nodes_geometry:
-            transform, geom_name = loaded.graph[node]
-            geom = loaded.geometry.get(geom_name)
-            if isinstance(geom, trimesh.Trimesh):
-                part = _part_from_trimesh(geom, np.asarray(transform, dtype=np.float64))
-                if part is not None:
-                    parts.append(part)
-    elif isinstance(loaded, trimesh.Trimesh):
-        part = _part_from_trimesh(loaded, np.eye(4))
-        if part is not None:
-            parts.append(part)
+    data = _read_bytes(p) if ext in (".obj", ".ply") else None
+    rewritten = None
+    if ext == ".obj" and _OBJ_RELATIVE_INDEX.search(b"\n" + data) is not None:
+        rewritten = _obj_absolute_indices(data, str(p))
+    parts = None
+    if native and data is not None:
+        parts = _native_parts(p, ext, data if rewritten is None else rewritten)
+    if parts is None:
+        parts = _trimesh_parts(p, ext, rewritten)
     if not parts:
         raise InputError(f"mesh file {str(p)!r}: contains no triangles")
     V = np.concatenate([q.vertices for q in parts])
