@@ -72,7 +72,14 @@ VAL_SPLITS = {
 }
 VARIANTS_RUN = [VARIANTS["paper"], VARIANTS["full"]]
 # settings tried for inexact CADs, on val only (bench_inexact.py --val)
-TRY_VARIANTS: list[Variant] = []
+TRY_VARIANTS: list[Variant] = [
+    Variant("tau2", {"verify": {"render": {"tau_rel": 0.2, "tau_min": 0.04}}},
+            description="render-and-compare with twice the depth tolerance (shape differences tolerated)"),
+    Variant("margin2", {"verify": {"render": {"turn_margin": 0.2}}},
+            description="twice the margin a turned hypothesis must beat the fit's own orientation by"),
+    Variant("no_extent", {"verify": {"extent": {"enabled": False}}},
+            description="the verified pose without the extent refit"),
+]
 
 
 def _annotations(ds: FrameDataset) -> dict[str, ObjectAnnotation]:

@@ -300,3 +300,29 @@ def test_align_many_and_align_candidates_keep_the_budget(scene, aligner_factory)
     many = al.align_many(out.rgb, out.depth, cam, masks=[out.instance == 1], cads=[mesh])
     candidates, _ = al.align_candidates(_obs(scene), [mesh])
     assert many[0].resized == candidates[0].resized == note
+
+
+def test_extent_refit_grows_the_verified_pose_to_the_observed_extent(scene, aligner_factory):
+    """Step 11: the result's pose is the verified pose with its box grown to cover the lifted
+    points (``geometry.extent.cover_observed_extent`` with ``verify.extent``'s settings); disabled,
+    it is the verified pose itself. With a CAD narrower than the object (x squashed by 0.7), every
+    axis of the box then holds the lifted points but for the 1 % tails on either side."""
+    from sufleca.geometry.extent import cover_observed_extent
+
+    mesh = scene[0]
+    narrow = Mesh(mesh.vertices * np.array([0.7, 1.0, 1.0]), mesh.faces, vertex_colors=mesh.vertex_colors,
+                  up_axis=mesh.up_axis, name=mesh.name + "-narrow")
+    on = aligner_factory(verify={"extent": {"percentile": 1.0}}).align(_obs(scene), narrow)
+    off = aligner_factory(verify={"extent": {"enabled": False}}).align(_obs(scene), narrow)
+    assert on.status == off.status == "ok"
+    np.testing.assert_array_equal(off.T_cam_from_cad.matrix(), off.verification.T_cam_from_cad.matrix())
+    assert on.verification.to_dict() == off.verification.to_dict()
+    expect = cover_observed_extent(off.T_cam_from_cad, on.artifacts.X_cam, np.asarray(narrow.bounds),
+                                   percentile=1.0, max_change=1.5)
+    np.testing.assert_allclose(on.T_cam_from_cad.matrix(), expect.matrix(), atol=1e-12)
+    assert np.all(on.T_cam_from_cad.s >= off.T_cam_from_cad.s - 1e-12)
+    X, T = on.artifacts.X_cam, on.T_cam_from_cad
+    Y = ((X - T.t) @ T.R) / T.s  # the lifted points in the CAD frame: inside its box but for the tails
+    lo, hi = np.asarray(narrow.bounds)
+    inside = ((Y >= lo - 1e-9) & (Y <= hi + 1e-9)).mean(axis=0)
+    assert np.all(inside >= 0.98 - 1e-3), inside

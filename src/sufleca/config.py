@@ -285,7 +285,8 @@ class RenderCompareConfig(ConfigBase):
     most ``max_observed_points`` lifted points; a round that raises the score by less than
     ``refine_min_gain`` is kept and ends the refinement), and the best-scoring pose is kept. It is
     ``confident`` when its depth agreement reaches ``confident_depth`` and its free-space share stays
-    at or below ``confident_free_space``.
+    at or below ``confident_free_space`` (1: no limit; calibrated on val with exact and inexact CADs,
+    docs/method.md step 10a.7).
 
     Upright prior: with ``upright`` (or whenever the observation gives ``up_cam``), each hypothesis
     also comes tilted upright, its CAD up axis along the scene's up direction (``Observation.up_cam``,
@@ -308,8 +309,8 @@ class RenderCompareConfig(ConfigBase):
     icp_steps: int = 2
     refine_min_gain: float = 0.02
     max_observed_points: int = 1500
-    confident_depth: float = 0.175
-    confident_free_space: float = 0.1
+    confident_depth: float = 0.15
+    confident_free_space: float = 1.0
     upright: bool = False
     tilt_weight: float = 0.0
 
@@ -386,6 +387,24 @@ def _moved_to_points(key: str) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class ExtentConfig(ConfigBase):
+    """The extent refit of the verified pose (``geometry.extent``, our addition, for CADs that are
+    another instance of the object's category): along the kept rotation, the CAD's box grows (scale
+    and translation) to cover the ``percentile`` .. ``100 - percentile`` extent of the lifted points,
+    by at most ``max_change`` times per axis; it never shrinks. Chosen on val with inexact CADs
+    (docs/method.md, step 11)."""
+
+    enabled: bool = True
+    percentile: float = 2.0
+    max_change: float = 1.5
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        check_field(0 <= self.percentile < 50, n, "percentile", self.percentile, "must be in [0, 50)")
+        check_field(self.max_change >= 1, n, "max_change", self.max_change, "must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
 class VerifyConfig(ConfigBase):
     """Verification of the pose over several hypotheses (docs/method.md step 10), our addition to
     the paper's method; ``enabled = False`` is the paper's single render selection and fit, as written.
@@ -400,7 +419,8 @@ class VerifyConfig(ConfigBase):
     Candidate CADs of one instance (verified retrieval, ``Aligner.align_candidates``), in "render"
     mode: with ``refine_candidates`` = n > 0, every candidate's selected view is fitted and its
     turns rendered and compared (no refinement), and only the n best by that total get the other
-    views and the refinement; 0: every candidate in full."""
+    views and the refinement; 0: every candidate in full. The kept pose is then refitted to the
+    observed extent (``extent``, ``ExtentConfig``)."""
 
     MOVED: ClassVar[Mapping[str, str]] = {key: _moved_to_points(key) for key in (
         "turns", "tau_rel", "tau_min", "margin", "free_space_weight", "refine_iters", "max_surface_points",
@@ -412,6 +432,7 @@ class VerifyConfig(ConfigBase):
     refine_candidates: int = 0
     render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
     points: PointAgreementConfig = dataclasses.field(default_factory=PointAgreementConfig)
+    extent: ExtentConfig = dataclasses.field(default_factory=ExtentConfig)
 
     def __post_init__(self) -> None:
         n = type(self).__name__

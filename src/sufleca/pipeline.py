@@ -28,6 +28,7 @@ import numpy as np
 from .config import AlignerConfig
 from .errors import InputError
 from .geometry.cleaning import LiftResult, lift_and_clean
+from .geometry.extent import cover_observed_extent
 from .geometry.fit_score import PoseUncertainty, fit_score, pose_covariance
 from .geometry.gravity import estimate_up
 from .geometry.resize import ResizedFrame, resize_frame, size_within_budget
@@ -203,6 +204,7 @@ class Aligner:
     8     ``_ransac``          9D RANSAC and refit
     9     ``_fit_score``       fit score and pose uncertainty over the inliers
     10    ``_verify``          ``verification.verify`` over the fits of the ranked views
+    11    ``_extent_refit``    the verified pose's box grown to the observed extent
     ====  ===================  ==========================================================
 
     ``_fit_view`` runs steps 6-9 on one view, ``_verify_views`` those of the ranked views not fitted
@@ -484,7 +486,16 @@ class Aligner:
         if outcome is None or outcome.view is None:
             return self._result(inst, fits[0], verification=outcome)
         source = next(f for f in fits if f.view == outcome.view)
-        return self._result(inst, source, verification=outcome, pose=outcome.T_cam_from_cad)
+        return self._result(inst, source, verification=outcome, pose=self._extent_refit(inst, outcome.T_cam_from_cad))
+
+    def _extent_refit(self, inst: _Instance, T_cam_from_cad: Transform9D) -> Transform9D:
+        """Step 11: the verified pose's box grown to cover the observed extent (``verify.extent``,
+        ``geometry.extent.cover_observed_extent``); unchanged when it is disabled."""
+        ecfg = self.config.verify.extent
+        if not ecfg.enabled:
+            return T_cam_from_cad
+        return cover_observed_extent(T_cam_from_cad, inst.lifted.X_cam, np.asarray(inst.mesh.bounds),
+                                     percentile=ecfg.percentile, max_change=ecfg.max_change)
 
     # ------------------------------------------------------------------ per view: steps 6-9
     def _fit_view(self, inst: _Instance, view: int) -> _ViewFit:
