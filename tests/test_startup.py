@@ -31,7 +31,7 @@ NOT_FOR_ALIGN = ("sufleca.eval", "sufleca.retrieval", "sufleca.view", "sufleca.t
                  "sufleca.fusion", "sufleca.predict", "sufleca.demo", "sufleca.parallel", "sufleca.warmup",
                  *(f"sufleca.cli.{c}" for c in COMMAND_MODULES if c != "align"),
                  "viser", "open3d", "matplotlib", "sklearn", "transformers", "ray", "pandas", "cv2", "torchvision",
-                 "trimesh", "networkx")
+                 "trimesh", "networkx", "scipy.spatial")
 # Not even loaded to build the command's parser (`sufleca align --help`, a misspelt option).
 NOT_FOR_PARSING = ("torch", "numba", "scipy", "trimesh", "PIL", "moderngl", "torch_quickfps", "sufleca.io",
                    "sufleca.pipeline", "sufleca.models", "sufleca.render", "sufleca.outputs", "sufleca.viz",

@@ -10,7 +10,6 @@ translation-ICP functions below the point-agreement mode (``verification.points`
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..types import Camera, Transform9D
@@ -39,6 +38,8 @@ def surface_agreement(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Tran
     P = P[np.isfinite(P).all(axis=1)]
     if len(X) == 0 or len(P) == 0:
         return 0.0
+    from scipy.spatial import cKDTree  # here: a one-shot render-mode align never loads scipy.spatial
+
     d, _ = cKDTree(T_cam_from_cad.apply(P)).query(X, k=1, distance_upper_bound=tau)
     return float(np.mean(np.isfinite(d)))
 
@@ -131,6 +132,8 @@ def refine_translation(X_cam: np.ndarray, P_cad: np.ndarray, T_cam_from_cad: Tra
     T = T_cam_from_cad
     if len(P) == 0 or len(X) == 0:
         return T
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(T.apply(P))  # a translation moves every sample alike: query X - offset instead
     offset = np.zeros(3)
     for i in range(int(iters)):
