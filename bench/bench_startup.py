@@ -11,8 +11,9 @@ Printed and written to ``bench/results/startup.json``:
 
 - wall and CPU (user + system) seconds per process: median, min, max over ``--runs``;
 - baselines in the same run: fresh processes that only start Python, only ``import torch``, and
-  import every third-party package the command cannot do without (torch, numba, scipy.spatial,
-  scipy.ndimage, trimesh): the floor the command stands on;
+  import every third-party package the command cannot do without (torch, numba, scipy.ndimage,
+  PIL; trimesh and scipy.spatial are no longer loaded for a .ply/.obj CAD in render mode): the
+  floor the command stands on;
 - where the time goes in one more fresh process (the script re-run as a child that runs the
   command's ``main`` with timers around its steps): the feature model, the CAD, the alignment (and
   its stage times from result.json), numba's loading of cached kernels (its one-time set-up
@@ -46,7 +47,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_S = 3.0  # issue #28: median wall of a fresh `sufleca align` on 2 cores
-FLOOR_IMPORTS = "import torch, numba, scipy.spatial, scipy.ndimage, trimesh"
+FLOOR_IMPORTS = "import torch, numba, scipy.ndimage, PIL.Image"
 SUFLECA = [sys.executable, "-m", "sufleca"]
 
 
