@@ -309,7 +309,7 @@ class RenderCompareConfig(ConfigBase):
     icp_steps: int = 2
     refine_min_gain: float = 0.02
     max_observed_points: int = 1500
-    confident_depth: float = 0.15
+    confident_depth: float = 0.1
     confident_free_space: float = 1.0
     upright: bool = False
     tilt_weight: float = 0.0
