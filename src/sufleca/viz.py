@@ -85,8 +85,9 @@ def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Tra
 
 
 def save_png(path: str | Path, image: np.ndarray) -> None:
-    """Write an (H,W,3) uint8 image as PNG."""
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(str(path))
+    """Write an (H,W,3) uint8 image as PNG, with zlib's fastest level (a 640 x 480 photo: 14 ms and
+    146 KiB against 42 ms and 107 KiB at PIL's default level 6; a one-shot align writes two)."""
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(str(path), compress_level=1)
 
 
 # glTF 2.0 constants: accessor component types, primitive modes, buffer-view targets.
