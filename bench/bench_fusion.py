@@ -14,7 +14,9 @@ depth-scale factors; ``FusionConfig(placement="mean")``), the default placement 
 scores alone as member weights (``placed_detector_weights``, an ablation of the verified weights),
 the default fusion (``placed``: joint centre and per-frame depth scales) and the joint
 render-and-compare refinement (``refined``, ``sufleca fuse --refine``; it reads the frames' masks and
-depths: finetuned_depth for mono, true_depth for clean). Also: accuracy per group of GT objects by
+depths: finetuned_depth for mono, true_depth for clean; each frame's depth scale refined too), and
+the refinement with the placement's depth scales held (``refined_held_scales``, an ablation:
+``FusionConfig(refine_depth_scales=False)``). Also: accuracy per group of GT objects by
 the number of frames that see them (1, 2-3, 4+), the median translation error of the per-frame rows
 and of the fused objects (each against the GT object whose CAD it names: in this synthetic layout a
 detection names its own object's CAD), association purity (share of an object's members that are of
@@ -53,7 +55,8 @@ def _accuracy_by_group(ev, seen: dict[tuple[str, str], int], gt_cad: dict[tuple[
 
 
 VARIANTS = (("vote", {"placement": "mean"}), ("placed_detector_weights", {"member_weight": "detector"}),
-            ("placed", {}), ("refined", {"refine": True}))
+            ("placed", {}), ("refined_held_scales", {"refine": True, "refine_depth_scales": False}),
+            ("refined", {"refine": True}))
 
 
 def _fused(members, root: Path, depth: str, overrides: dict, cads: CadMeshes):
@@ -115,7 +118,9 @@ def one_depth(root: Path, csv_path: Path, depth: str) -> dict:
             res["n_refined"] = n_refined
     res["median_t_err_cm"] = t_err
     res["ms_per_object"] = {"vote_and_place": 1000 * seconds["placed"] / max(res["n_objects_placed"], 1),
-                            "refine": 1000 * (seconds["refined"] - seconds["placed"]) / max(res["n_refined"], 1)}
+                            "refine": 1000 * (seconds["refined"] - seconds["placed"]) / max(res["n_refined"], 1),
+                            "refine_held_scales": 1000 * (seconds["refined_held_scales"] - seconds["placed"])
+                            / max(res["n_refined"], 1)}
     return res
 
 
@@ -154,7 +159,7 @@ def main() -> None:
         print(f"  {depth}: {' / '.join(names)}  {line}")
     ms = result["ms_per_object"]
     print(f"\nvote and placement: {ms['vote_and_place']:.2f} ms per object; refinement {ms['refine']:.0f} ms per "
-          f"refined object")
+          f"refined object ({ms['refine_held_scales']:.0f} ms with the depth scales held)")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -100,3 +100,27 @@ def test_fuse_refine_writes_refined_objects_and_workers_agree(export, tmp_path):
     assert _scenes_accuracy(tmp_path, root / "full_annotations.json", outs[0], "ev_refined") == pytest.approx(100.0)
     with pytest.raises(InputError, match=r"^--depth: 'sideways' is not one of"):
         fuse_predictions(preds, root, tmp_path / "o.csv", depth="sideways", progress=False)
+
+
+def test_free_depth_scales_undo_a_frame_depth_off_by_a_factor(export):
+    """One frame's depth 8 % too near and left so by the placement (factor 1): with free depth
+    scales the refinement finds that frame's factor (1/0.92 within 2 %), keeps the other within 4 % of 1,
+    and ends nearer the object than with the scales held; never below the start's score."""
+    _, root = export
+    mesh, T_gt, seen = _object_in_two_frames(root)
+    cfg = RenderCompareConfig()
+    (f0, d0), (f1, d1) = seen
+    evidence = [frame_evidence(f0.depth * 0.92, f0.labels == d0.index, f0.camera, f0.T_world_from_cam,
+                               depth_scale=1.0, weight=1.0, cfg=cfg),
+                frame_evidence(f1.depth, f1.labels == d1.index, f1.camera, f1.T_world_from_cam,
+                               depth_scale=1.0, weight=1.0, cfg=cfg)]
+    T0 = Transform9D(T_gt.R, T_gt.t + np.array([0.03, 0.0, 0.03]), T_gt.s)
+    held = refine_object(mesh, T0, evidence, cfg=cfg, rounds=6, icp_steps=2, scale_bounds=BOUNDS)
+    free = refine_object(mesh, T0, evidence, cfg=cfg, rounds=6, icp_steps=2, scale_bounds=BOUNDS,
+                         free_depth_scales=True)
+    assert held.depth_scales == (1.0, 1.0)
+    assert free.depth_scales[0] == pytest.approx(1 / 0.92, rel=0.02)
+    assert free.depth_scales[1] == pytest.approx(1.0, abs=0.04)  # the displaced start pulls it a little
+    assert free.score.mean >= free.start.mean
+    err = lambda r: np.linalg.norm(r.T_world_from_cad.t - T_gt.t)  # noqa: E731
+    assert err(free) < err(held), (err(free), err(held))

@@ -33,7 +33,8 @@ class FusionConfig(ConfigBase):
     Refinement (``refine``, ``fusion.refine``): the fused pose of an object of two agreeing members
     or more, refined against all their frames by render-and-compare (``render``: the crop, depth
     tolerance, score weights and confidence thresholds of single-view verification) over
-    ``refine_rounds`` renders with ``refine_icp_steps`` Gauss-Newton steps each; a refined object is
+    ``refine_rounds`` renders with ``refine_icp_steps`` Gauss-Newton steps each (with
+    ``refine_depth_scales``, each frame's depth scale re-estimated too; ``fusion.refine``); a refined object is
     confident when, besides the support, its frames' mean depth agreement reaches
     ``render.confident_depth`` and their mean free-space share stays within
     ``render.confident_free_space``.
@@ -55,6 +56,7 @@ class FusionConfig(ConfigBase):
     refine: bool = False
     refine_rounds: int = 6
     refine_icp_steps: int = 2
+    refine_depth_scales: bool = True
     render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
 
     def __post_init__(self) -> None:

@@ -18,6 +18,13 @@ its member weight whatever its number of pairs. The pairing radius shrinks from 
 new pose replaces the current one only when the mean score rises: the refined pose never scores
 below the fused one. A round that does not improve, a scale outside the bounds, or too few pairs
 ends it. Deterministic.
+
+With ``free_depth_scales`` each round first re-estimates every frame's depth scale at the current
+pose (``depth_scale_update``: the median ratio of rendered to observed depth over the mask pixels
+both cover and that lie within ``DEPTH_BAND`` of each other, at most ``DEPTH_SCALE_STEP`` per round
+and ``DEPTH_SCALE_BOUND`` in all, either way, from the placement's factor) and keeps the new scales
+only when the joint score at that pose rises with them: the depths are then free beside the pose,
+and the result never scores below the fused pose with the placement's scales.
 """
 
 from __future__ import annotations
@@ -47,6 +54,9 @@ from ..verification.refine import (
 )
 from ..verification.scoring import RenderScore, score_pose
 
+DEPTH_BAND = 0.25  # pixels whose rendered and observed depths differ by more than this share vote on no scale
+DEPTH_SCALE_STEP = 1.1  # one round changes a frame's depth scale by at most this factor, either way
+DEPTH_SCALE_BOUND = 1.3  # ... and the refinement by at most this factor in all, from the placement's
 FAILED_FRAME_SCORE = -1.0  # the score of a frame where the posed CAD renders nothing (the worst of w_d A + w_s S - w_f V is -1)
 REACH = 3.0  # the first round pairs within REACH * tau (as single-view refinement)
 
@@ -62,6 +72,15 @@ class FrameEvidence:
     T_cam_from_world: Transform9D
     tau: float
     weight: float
+    scale: float = 1.0  # the refinement's factor on the frame's depth, beyond the placement's
+
+    def rescaled(self, c: float, cfg: RenderCompareConfig) -> FrameEvidence:
+        """The same frame with its depth (crop depth and observed points) multiplied by ``c`` (the
+        lifted points of a depth map scaled by ``c`` are the points scaled by ``c``)."""
+        X = self.obs.X * c
+        view = dataclasses.replace(self.view, depth=(self.view.depth * np.float32(c)).astype(np.float32))
+        return dataclasses.replace(self, view=view, obs=dataclasses.replace(self.obs, X=X),
+                                   tau=agreement_threshold(X, cfg.tau_rel, cfg.tau_min), scale=self.scale * c)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +109,7 @@ class JointRefinement:
     start: JointScore
     steps: int
     renders: int
+    depth_scales: tuple[float, ...] = ()  # per evidence, the refinement's factor on its depth (1: unchanged)
 
 
 def frame_evidence(depth: np.ndarray, mask: np.ndarray, camera: Camera, T_world_from_cam: Transform9D, *,
@@ -144,15 +164,50 @@ def _joint_pairs(evidence: Sequence[FrameEvidence], surfaces: Sequence, T_world_
     return PairSet.stack([p.weighted(w * mean_n) for w, p in sets])
 
 
+def depth_scale_update(ev: FrameEvidence, rendered: np.ndarray | None) -> float:
+    """The factor on a frame's depth that brings it to the posed CAD's rendered crop depth
+    ``rendered`` (size,size) float32, 0 = background: the median of rendered over observed depth
+    on the mask pixels where both are valid and within ``DEPTH_BAND`` of each other, within
+    ``DEPTH_SCALE_STEP`` and keeping the frame's total factor within ``DEPTH_SCALE_BOUND``; 1 with
+    fewer than ``MIN_PAIRS`` such pixels or no render."""
+    if rendered is None:
+        return 1.0
+    D_o, D_r = ev.view.depth, rendered
+    ok = ev.view.mask & (D_o > 0) & (D_r > 0)
+    ratio = D_r[ok] / D_o[ok]
+    ratio = ratio[np.abs(ratio - 1.0) <= DEPTH_BAND]
+    if len(ratio) < MIN_PAIRS:
+        return 1.0
+    c = float(np.clip(np.median(ratio), 1 / DEPTH_SCALE_STEP, DEPTH_SCALE_STEP))
+    return float(np.clip(ev.scale * c, 1 / DEPTH_SCALE_BOUND, DEPTH_SCALE_BOUND) / ev.scale)
+
+
+def _rescale(mesh: Mesh, T_world_from_cad: Transform9D, evidence: Sequence[FrameEvidence], renders: list,
+             cfg: RenderCompareConfig) -> tuple[list[FrameEvidence], JointScore, list]:
+    """The evidence with every frame's depth scale re-estimated at the pose (``depth_scale_update``),
+    its joint score and renders."""
+    moved = [ev.rescaled(depth_scale_update(ev, None if out is None else out.depth), cfg)
+             for ev, out in zip(evidence, renders)]
+    score, outs = joint_score(mesh, T_world_from_cad, moved, cfg)
+    return moved, score, outs
+
+
 def refine_object(mesh: Mesh, T_world_from_cad: Transform9D, evidence: Sequence[FrameEvidence], *,
                   cfg: RenderCompareConfig, rounds: int, icp_steps: int,
-                  scale_bounds: tuple[float, float, float]) -> JointRefinement:
-    """Refine a fused object's world pose against its frames (module docstring); ``scale_bounds`` =
-    (min scale, max scale, max aspect) a refined pose must keep."""
+                  scale_bounds: tuple[float, float, float], free_depth_scales: bool = False) -> JointRefinement:
+    """Refine a fused object's world pose (and, with ``free_depth_scales``, its frames' depth
+    scales) against its frames (module docstring); ``scale_bounds`` = (min scale, max scale, max
+    aspect) a refined pose must keep."""
     best_T = T_world_from_cad
+    evidence = list(evidence)
     start, renders_out = joint_score(mesh, best_T, evidence, cfg)
     best, n_renders, steps = start, len(evidence), 0
     for r in range(int(rounds)):
+        if free_depth_scales:
+            moved, score, outs = _rescale(mesh, best_T, evidence, renders_out, cfg)
+            n_renders += len(evidence)
+            if score.mean > best.mean + 1e-9:
+                evidence, best, renders_out = moved, score, outs
         surfaces = [None if out is None else
                     visible_surface(out, ev.view, ev.tau, compose(ev.T_cam_from_world, best_T).R)
                     for ev, out in zip(evidence, renders_out)]
@@ -172,4 +227,4 @@ def refine_object(mesh: Mesh, T_world_from_cad: Transform9D, evidence: Sequence[
             break
         best_T, best, renders_out = T, score, outs
         steps += 1
-    return JointRefinement(best_T, best, start, steps, n_renders)
+    return JointRefinement(best_T, best, start, steps, n_renders, tuple(ev.scale for ev in evidence))

@@ -8,7 +8,9 @@ weight (``refine.frame_evidence``), and the object's world pose refined against 
 confident when it was (the vote's support) and its frames' mean depth agreement and free-space share
 pass single-view verification's thresholds (``FusionConfig.render``). Objects seen in one frame,
 whose members disagree, with fewer than two frames that give evidence (a frame the dataset skips,
-a mask that lifts to too few points) or without a readable mesh are kept as they are.
+a mask that lifts to too few points) or without a readable mesh are kept as they are. With
+``FusionConfig.refine_depth_scales`` the frames' depth scales are refined too, and the object's
+``depth_scales`` are the placement's times the refinement's factors.
 """
 
 from __future__ import annotations
@@ -48,18 +50,19 @@ class _Frames:
 
 
 def object_evidence(ob: FusedObject, frames: Callable[[str], Any], weights: np.ndarray,
-                    config: FusionConfig) -> list[FrameEvidence]:
-    """The evidence of an object's agreeing members (``weights``: theirs, in order)."""
+                    config: FusionConfig) -> list[tuple[int, FrameEvidence]]:
+    """The evidence of an object's agreeing members (``weights``: theirs, in order), each with the
+    index of its member in ``ob.members``."""
     out = []
-    agreeing = [(m, a) for m, ok, a in zip(ob.members, ob.agree, ob.depth_scales) if ok]
-    for (m, a), w in zip(agreeing, weights):
+    agreeing = [(i, m, a) for i, (m, ok, a) in enumerate(zip(ob.members, ob.agree, ob.depth_scales)) if ok]
+    for (i, m, a), w in zip(agreeing, weights):
         fr = frames(m.frame)
         if fr is None:
             continue
         ev = frame_evidence(fr.depth, fr.labels == m.instance, fr.camera, fr.T_world_from_cam, depth_scale=a,
                             weight=float(w), cfg=config.render)
         if ev is not None:
-            out.append(ev)
+            out.append((i, ev))
     return out
 
 
@@ -78,14 +81,18 @@ def refine_scene(objects: Sequence[FusedObject], data: Any, cads: Any, config: F
             out.append(ob)
             continue
         agreeing = [m for m, ok in zip(ob.members, ob.agree) if ok]
-        evidence = object_evidence(ob, frames, weights_of(agreeing, config), config)
-        if len(evidence) < 2:
+        indexed = object_evidence(ob, frames, weights_of(agreeing, config), config)
+        if len(indexed) < 2:
             out.append(ob)
             continue
-        ref = refine_object(mesh, ob.T_world_from_cad, evidence, cfg=rc, rounds=config.refine_rounds,
-                            icp_steps=config.refine_icp_steps, scale_bounds=_scale_bounds())
+        ref = refine_object(mesh, ob.T_world_from_cad, [ev for _, ev in indexed], cfg=rc,
+                            rounds=config.refine_rounds, icp_steps=config.refine_icp_steps,
+                            scale_bounds=_scale_bounds(), free_depth_scales=config.refine_depth_scales)
+        scales = list(ob.depth_scales)
+        for (i, _), c in zip(indexed, ref.depth_scales):
+            scales[i] *= c
         confident = (ob.confident and ref.score.depth_agreement >= rc.confident_depth
                      and ref.score.free_space <= rc.confident_free_space)
         out.append(dataclasses.replace(ob, T_world_from_cad=ref.T_world_from_cad, refine_score=ref.score.mean,
-                                       confident=bool(confident)))
+                                       confident=bool(confident), depth_scales=tuple(scales)))
     return out
