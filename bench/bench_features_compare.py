@@ -3,7 +3,7 @@
     sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
     sufleca data make --split test --n 120 --seed 0 --degrade mono --out ../datasets/test
     sufleca data make --split test --n 120 --seed 0 --degrade none --out ../datasets/test_clean
-    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --out ../datasets/real_assets
+    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --assets ASSETS --out ../datasets/real_assets
     OMP_WAIT_POLICY=PASSIVE sufleca train configs/rgbn.yaml
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python bench/bench_features_compare.py --rgbn runs/rgbn/best_model.pt
 

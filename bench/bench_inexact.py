@@ -20,7 +20,7 @@ The splits (paths relative to the repository root)::
 
     sufleca data make --split test --n 120 --seed 0 --degrade mono --inexact-cad 1.0 --out ../datasets/test_inexact
     sufleca data make --split test --n 120 --seed 0 --degrade none --inexact-cad 1.0 --out ../datasets/test_clean_inexact
-    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --inexact-cad 1.0 --out ../datasets/real_assets_inexact
+    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --assets ASSETS --inexact-cad 1.0 --out ../datasets/real_assets_inexact
     # and the exact splits of bench_verify.py: ../datasets/test, ../datasets/test_clean, ../datasets/real_assets
 
     .venv/bin/python bench/bench_inexact.py      # -> bench/results/inexact.json

@@ -13,7 +13,7 @@ The splits (paths relative to the repository root, as the README makes them)::
 
     sufleca data make --split test --n 120 --seed 0 --degrade mono --out ../datasets/test
     sufleca data make --split test --n 120 --seed 0 --degrade none --out ../datasets/test_clean
-    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --out ../datasets/real_assets
+    sufleca data make --split real-assets --n 100 --seed 0 --degrade mono --assets ASSETS --out ../datasets/real_assets
     sufleca data make --split val --n 150 --seed 2 --degrade mono --out ../datasets/val
 
     .venv/bin/python bench/bench_verify.py            # or --sweep

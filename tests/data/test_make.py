@@ -58,6 +58,18 @@ def test_real_assets_split(tmp_path):
     assert ds.info["shape_seed_range"] == [900000, 1000000]
 
 
+def test_real_assets_without_a_folder_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("SUFLECA_ASSETS", raising=False)
+    rc = main(["data", "make", "--split", "real-assets", "--n", "1", "--out", str(tmp_path / "r"), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--assets" in err and "SUFLECA_ASSETS" in err and "wooden_table_02_1k.gltf" in err
+    assert "\n" not in err and "shared" not in err and not (tmp_path / "r").exists()
+    monkeypatch.setenv("SUFLECA_ASSETS", str(tmp_path / "absent"))  # the variable is read when --assets is absent
+    rc = main(["data", "make", "--split", "real-assets", "--n", "1", "--out", str(tmp_path / "r"), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "absent" in err and "not found" in err
+
+
 def test_missing_assets_folder_is_a_one_line_error(tmp_path, capsys):
     rc = main(["data", "make", "--split", "real-assets", "--n", "1", "--out", str(tmp_path / "r"),
                "--assets", str(tmp_path / "absent"), "--no-progress"])

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .options import add_run_options
 
-DEFAULT_ASSETS = "../shared/data/polyhaven-furniture"
+ASSETS_ENV = "SUFLECA_ASSETS"  # the Poly Haven folder when --assets is not given (docs/datasets.md)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,8 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability that a frame shows the scene's synthetic counterpart (random background, "
                         "new textures) instead of the room (default 0)")
     m.add_argument("--views-per-scene", type=int, default=None, help="frames per scene (default 3)")
-    m.add_argument("--assets", default=DEFAULT_ASSETS,
-                   help=f"folder of the Poly Haven meshes for --split real-assets (default {DEFAULT_ASSETS})")
+    m.add_argument("--assets", default=None,
+                   help=f"folder of the Poly Haven meshes for --split real-assets (default: ${ASSETS_ENV}; "
+                        "docs/datasets.md says which files and where to get them)")
     m.add_argument("--layout", choices=("sufleca", "scannet25k"), default="sufleca",
                    help="folder layout: sufleca (our frame format, for bench/train) or scannet25k (the layout "
                         "of the authors' evaluation, for `sufleca predict`; docs/datasets.md)")
@@ -47,12 +48,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
+def real_assets_folder(args: argparse.Namespace) -> str:
+    """The folder of the real-assets split's meshes: ``--assets``, else ``$SUFLECA_ASSETS``; one line when neither."""
+    import os
+
+    from ..data.synthetic import REAL_ASSETS
+    from ..errors import InputError
+
+    folder = args.assets or os.environ.get(ASSETS_ENV)
+    if not folder:
+        raise InputError(f"--split real-assets needs --assets DIR (or ${ASSETS_ENV}): a folder with the Poly Haven "
+                         f"CC0 models {', '.join(sorted(REAL_ASSETS))} (glTF, 1k; see docs/datasets.md)")
+    return folder
+
+
 def run_make(args: argparse.Namespace) -> int:
     from ..data.make import make_dataset
     from ..data.synthetic import SceneConfig
     from ..errors import InputError
     from ..io import check_writable_dir
 
+    assets = real_assets_folder(args) if args.split == "real-assets" else None
     check_writable_dir(args.out, "--out")
     cfg = SceneConfig()
     if args.views_per_scene is not None:
@@ -73,7 +89,7 @@ def run_make(args: argparse.Namespace) -> int:
     info = make_dataset(args_out, args.split, args.n, seed=args.seed, degrade=args.degrade,
                         inexact_cad=args.inexact_cad, workers=args.workers, scene_config=cfg,
                         counterpart_probability=args.counterparts,
-                        assets_dir=args.assets if args.split == "real-assets" else None,
+                        assets_dir=assets,
                         progress=not args.no_progress)
     if args.layout == "scannet25k":
         from ..data.dataset import FrameDataset

@@ -376,14 +376,16 @@ class FrameDataset(Sequence[Frame]):
 
     def make_command(self) -> str:
         """The ``sufleca data make`` command that writes this dataset (its split, size, seed and
-        degradation as recorded in ``dataset.json``; ``--out`` left as ``DIR``): results record it
-        instead of this machine's path."""
+        degradation as recorded in ``dataset.json``; ``--out`` left as ``DIR``, the real-assets
+        split's ``--assets`` as ``ASSETS``): results record it instead of this machine's paths."""
         info = self.info
         counts = info.get("counts", {})
         parts = [f"sufleca data make --split {info.get('split')} --n {len(self)} --seed {info.get('seed')}",
                  f"--degrade {info.get('degrade', 'none')}"]
         if info.get("inexact_cad"):
             parts.append(f"--inexact-cad {info['inexact_cad']:g}")
+        if info.get("split") == "real-assets":
+            parts.append("--assets ASSETS")
         if info.get("counterpart_probability"):
             parts.append(f"--counterparts {info['counterpart_probability']:g}")
         scenes = counts.get("scenes")
