@@ -16,7 +16,7 @@ alternating from one instance to the next):
   again for each candidate;
 - ``compiled``: the current ICP (``verification.icp``: grid nearest neighbours and the normal
   equations in one compiled call per round) with the baseline's settings: the same poses;
-- ``new``: the current defaults (``refine_min_gain``, ``refine_candidates``).
+- ``new``: the current defaults (``refine_min_gain``, ``refine_candidates``, ``candidates_min_gain``).
 
 Parts:
 
@@ -26,7 +26,7 @@ Parts:
   symmetry-aware, every instance with a mask counted); ratios against ``baseline``.
 - ``retrieval``: verified retrieval at K = ``--k`` (default ``DEFAULT_VERIFY_TOP``) on the val
   split as ``bench/bench_retrieval_verified.py`` runs it (an index of the split's CADs, the shipped
-  model and retrieval head, category given), ``baseline`` against ``new`` (and ``new`` with each
+  model and retrieval head, category given), ``baseline`` against ``compiled`` and ``new`` (or each
   ``--candidates`` value of ``refine_candidates``): top-1 (the chosen CAD is the instance's own),
   ``inst_acc`` of the chosen CAD's pose, the median ms per instance (retrieval, the shared
   observation work once, each candidate's own alignment; pools built beforehand).
@@ -393,7 +393,6 @@ def main() -> None:
     if "retrieval" in parts:
         cands = [int(c) for c in args.candidates.split(",") if c.strip()]
         variants = aligners(model, Path(args.pools), cands)
-        variants.pop("compiled")
         if cands:
             variants.pop("new")
 

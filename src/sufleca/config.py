@@ -419,8 +419,10 @@ class VerifyConfig(ConfigBase):
     Candidate CADs of one instance (verified retrieval, ``Aligner.align_candidates``), in "render"
     mode: with ``refine_candidates`` = n > 0, every candidate's selected view is fitted and its
     turns rendered and compared (no refinement), and only the n best by that total get the other
-    views and the refinement; 0: every candidate in full. The kept pose is then refitted to the
-    observed extent (``extent``, ``ExtentConfig``)."""
+    views and the refinement; 0: every candidate in full. Their refinement ends by
+    ``candidates_min_gain`` instead of ``render.refine_min_gain``: the choice compares totals
+    across CADs, which a refinement cut short reorders (0: every round that improves). The kept
+    pose is then refitted to the observed extent (``extent``, ``ExtentConfig``)."""
 
     MOVED: ClassVar[Mapping[str, str]] = {key: _moved_to_points(key) for key in (
         "turns", "tau_rel", "tau_min", "margin", "free_space_weight", "refine_iters", "max_surface_points",
@@ -430,6 +432,7 @@ class VerifyConfig(ConfigBase):
     mode: str = "render"
     n_views: int = 3
     refine_candidates: int = 0
+    candidates_min_gain: float = 0.0
     render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
     points: PointAgreementConfig = dataclasses.field(default_factory=PointAgreementConfig)
     extent: ExtentConfig = dataclasses.field(default_factory=ExtentConfig)
@@ -439,6 +442,7 @@ class VerifyConfig(ConfigBase):
         check_field(self.mode in VERIFY_MODES, n, "mode", self.mode, f"must be one of {VERIFY_MODES}")
         check_field(self.n_views >= 1, n, "n_views", self.n_views, "must be >= 1")
         check_field(self.refine_candidates >= 0, n, "refine_candidates", self.refine_candidates, "must be >= 0")
+        check_field(self.candidates_min_gain >= 0, n, "candidates_min_gain", self.candidates_min_gain, "must be >= 0")
 
     @property
     def active(self) -> bool:

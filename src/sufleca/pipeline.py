@@ -115,7 +115,9 @@ class _Instance:
     of the stage times); view_scores (n_views,) and selected: step 5, ranked: the views to fit;
     fits: steps 6-9 per view fitted so far (``fork`` gives each candidate its own); target: the
     observation's render-and-compare target (``verification.render_target``), made once for the
-    candidate CADs of ``align_candidates`` (None: ``verify`` makes it)."""
+    candidate CADs of ``align_candidates`` (None: ``verify`` makes it); candidates: whether the
+    instance's CADs are compared (``align_candidates`` with more than one: the refinement ends by
+    ``verify.candidates_min_gain``)."""
 
     obs: Observation
     timer: _Timer
@@ -132,6 +134,7 @@ class _Instance:
     ranked: list[int] | None = None
     fits: dict[int, _ViewFit] = dataclasses.field(default_factory=dict)
     target: Any = None
+    candidates: bool = False
 
     def fork(self) -> _Instance:
         """The same instance with its own timer (``_Timer.fork``) and fits, for one more candidate CAD."""
@@ -308,6 +311,7 @@ class Aligner:
             if render:  # one crop, tolerance and prepared observed points for every candidate
                 seen.target = render_target(seen.obs, seen.lifted.X_cam, vcfg.render)
                 seen.timer.lap("featurize")
+            seen.candidates = len(cads) > 1
             if render and 0 < vcfg.refine_candidates < len(cads):
                 results = self._coarse_to_fine(seen, [self._mesh(c) for c in cads], vcfg.refine_candidates)
             else:
@@ -476,7 +480,11 @@ class Aligner:
         first; ``coarse``: no refinement); the result keeps the correspondence fit the chosen pose
         came from, with the chosen pose (the selected view's fit when no fit succeeded)."""
         cfg = self.config
-        vcfg = cfg.verify.replace(render=cfg.verify.render.replace(refine_top=0)) if coarse else cfg.verify
+        vcfg = cfg.verify
+        if coarse:
+            vcfg = vcfg.replace(render=vcfg.render.replace(refine_top=0))
+        elif inst.candidates and vcfg.candidates_min_gain != vcfg.render.refine_min_gain:
+            vcfg = vcfg.replace(render=vcfg.render.replace(refine_min_gain=vcfg.candidates_min_gain))
         outcome = verify(vcfg.mode, [FittedView(f.view, f.status, f.T_cam_from_cad) for f in fits],
                          observation=inst.obs, X_obs_cam=inst.lifted.X_cam, mesh=inst.mesh,
                          surface_cad=inst.pool.surface_cad, cfg=vcfg,

@@ -145,3 +145,29 @@ def test_coarse_to_fine_verifies_only_the_best_candidates_in_full(case):
     assert all(candidate_score(c2f[rest]) <= candidate_score(c2f[i]) for i in refined)
     every, _ = run(len(meshes))
     assert [r.verification.to_dict() for r in every] == [r.verification.to_dict() for r in full]
+
+
+def test_candidates_refine_by_their_own_min_gain(case):
+    """Compared candidates end their refinement by ``verify.candidates_min_gain``, whatever
+    ``verify.render.refine_min_gain`` says (that one is a single CAD's): the same verification as
+    with both set alike; a single CAD through ``align_candidates`` keeps ``refine_min_gain``."""
+    from sufleca.config import AlignerConfig
+    from sufleca.io import read_depth, read_image, read_mask
+    from sufleca.pipeline import Aligner
+    from sufleca.types import Observation
+
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    obs = Observation(read_image(case / "rgb.png"), read_depth(case / "depth.png"), read_mask(case / "mask.png"), cam)
+    meshes = [case / "lib" / "cabinet" / f"s{s}.ply" for s in (TRUE, *OTHERS)]
+
+    def run(single, candidates, cads=meshes):
+        cfg = AlignerConfig.from_dict({"verify": {"candidates_min_gain": candidates,
+                                                  "render": {"refine_min_gain": single}}})
+        results, _ = Aligner(cfg, pool_cache=case / "pools").align_candidates(obs, cads)
+        return [r.verification.to_dict() for r in results]
+
+    full, stopped = run(0.0, 0.0), run(1.0, 1.0)
+    assert full != stopped  # a gain of 1 ends every refinement after its first kept round
+    assert run(1.0, 0.0) == full
+    assert run(0.0, 1.0) == stopped
+    assert run(1.0, 0.0, meshes[:1]) == stopped[:1]  # one CAD: nothing compared
