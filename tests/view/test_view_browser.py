@@ -81,7 +81,8 @@ def test_the_scene_is_drawn_and_a_click_hides_a_cad(live):
 
     browser.click_checkbox("show CAD 0:bathtub")
     assert wait_for(lambda: handle.toggles[name].value is False), "the click did not reach the server"
-    assert handle.cads[name].visible is False
+    # viser sets the checkbox's value before it runs the callback that hides the node: wait for both
+    assert wait_for(lambda: handle.cads[name].visible is False), "the CAD node was not hidden"
     hidden = browser.wait_for_change(shown)
     diff = mean_abs_diff(shown, hidden)
     assert diff > 0.3, f"hiding the CAD changed the canvas by {diff:.2f} grey levels only"
@@ -164,7 +165,7 @@ def test_fused_objects_are_drawn_in_the_world_and_a_click_hides_one(objects_csv)
 
             browser.click_checkbox("show 0:bathtub")
             assert wait_for(lambda: handle.toggles["/objects/0"].value is False), "the click did not reach the server"
-            assert handle.cads["/objects/0"].visible is False
+            assert wait_for(lambda: handle.cads["/objects/0"].visible is False), "the object node was not hidden"
             hidden = poll_canvas(browser, lambda s: green_pixels(s) < 0.2 * n_shown, timeout=30)
             assert green_pixels(hidden) < 0.2 * n_shown, (green_pixels(hidden), n_shown)
             assert image_variance(hidden) > BLANK_VARIANCE  # the other objects and the cameras are still there
