@@ -55,8 +55,8 @@ from sufleca.eval.errors import AccuracyConfig, pose_errors
 from sufleca.models.registry import load_featurizer
 from sufleca.pipeline import Aligner, candidate_score
 from sufleca.retrieval import CadSource, build_index, retrieve
-from sufleca.retrieval.index import RetrievalIndex
 from sufleca.retrieval.head import retrieval_featurizer
+from sufleca.retrieval.index import RetrievalIndex
 from sufleca.types import AlignmentResult, Observation
 from sufleca.verification import RenderOutcome
 

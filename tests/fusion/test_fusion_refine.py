@@ -122,5 +122,8 @@ def test_free_depth_scales_undo_a_frame_depth_off_by_a_factor(export):
     assert free.depth_scales[0] == pytest.approx(1 / 0.92, rel=0.02)
     assert free.depth_scales[1] == pytest.approx(1.0, abs=0.04)  # the displaced start pulls it a little
     assert free.score.mean >= free.start.mean
-    err = lambda r: np.linalg.norm(r.T_world_from_cad.t - T_gt.t)  # noqa: E731
+
+    def err(r):
+        return np.linalg.norm(r.T_world_from_cad.t - T_gt.t)
+
     assert err(free) < err(held), (err(free), err(held))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .options import add_run_options
 
-ASSETS_ENV = "SUFLECA_ASSETS"  # the Poly Haven folder when --assets is not given (docs/datasets.md)
+ASSETS_ENV = "SUFLECA_ASSETS"  # the Poly Haven folder when --assets is not given (docs/formats.md)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--views-per-scene", type=int, default=None, help="frames per scene (default 3)")
     m.add_argument("--assets", default=None,
                    help=f"folder of the Poly Haven meshes for --split real-assets (default: ${ASSETS_ENV}; "
-                        "docs/datasets.md says which files and where to get them)")
+                        "docs/formats.md, Synthetic datasets, says which files and where to get them)")
     m.add_argument("--layout", choices=("sufleca", "scannet25k"), default="sufleca",
                    help="folder layout: sufleca (our frame format, for bench/train) or scannet25k (the layout "
                         "of the authors' evaluation, for `sufleca predict`; docs/datasets.md)")
@@ -58,7 +58,8 @@ def real_assets_folder(args: argparse.Namespace) -> str:
     folder = args.assets or os.environ.get(ASSETS_ENV)
     if not folder:
         raise InputError(f"--split real-assets needs --assets DIR (or ${ASSETS_ENV}): a folder with the Poly Haven "
-                         f"CC0 models {', '.join(sorted(REAL_ASSETS))} (glTF, 1k; see docs/datasets.md)")
+                         f"CC0 models {', '.join(sorted(REAL_ASSETS))} (glTF, 1k; see docs/formats.md, "
+                         "Synthetic datasets)")
     return folder
 
 

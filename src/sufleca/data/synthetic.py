@@ -50,7 +50,7 @@ SPLITS: dict[str, tuple[int, int]] = {
     "real-assets": (900_000, 1_000_000),
 }
 
-# The Poly Haven models of the real-assets split (file -> category, symmetry; docs/datasets.md). The
+# The Poly Haven models of the real-assets split (file -> category, symmetry; docs/formats.md). The
 # stool is four-fold symmetric to within 2 cm (measured: 180 deg 5 mm, 90 deg 19 mm Hausdorff),
 # the table two-fold (0.3 mm), the cabinet not at all.
 REAL_ASSETS: dict[str, tuple[str, str]] = {
