@@ -38,7 +38,8 @@ from sufleca.render.renderer import Renderer, gl_context
 from sufleca.render.views import view_cameras
 
 ROOT = Path(__file__).resolve().parents[1]
-POLYHAVEN = ROOT.parent / "shared" / "data" / "polyhaven-furniture"
+# the Poly Haven meshes of the real-assets split ($SUFLECA_ASSETS; docs/formats.md), else the developers' copy
+POLYHAVEN = Path(os.environ.get("SUFLECA_ASSETS") or ROOT.parent / "shared" / "data" / "polyhaven-furniture")
 REPEATS = 5  # passes over the six views
 
 
