@@ -79,6 +79,12 @@ TRY_VARIANTS: list[Variant] = [
             description="twice the margin a turned hypothesis must beat the fit's own orientation by"),
     Variant("no_extent", {"verify": {"extent": {"enabled": False}}},
             description="the verified pose without the extent refit"),
+    Variant("refine3", {"verify": {"render": {"refine_top": 3}}},
+            description="three hypotheses refined instead of two (the right turn is often second or third)"),
+    Variant("silhouette2", {"verify": {"render": {"silhouette_weight": 2.0}}},
+            description="the silhouette agreement weighted twice (the outline depends less on the shape's details)"),
+    Variant("depth_half", {"verify": {"render": {"depth_weight": 0.5}}},
+            description="the depth agreement weighted half (another shape's depth agrees less whatever the pose)"),
 ]
 
 
