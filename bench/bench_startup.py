@@ -10,7 +10,8 @@ compiled (0 after set-up).
 Printed and written to ``bench/results/startup.json``:
 
 - wall and CPU (user + system) seconds per process: median, min, max over ``--runs``;
-- baselines in the same run: fresh processes that only start Python, only ``import torch``, and
+- baselines in the same run: the same command with Python's garbage collector left running and
+  the heap not frozen at exit (how it ran before; the ratio is printed); fresh processes that only start Python, only ``import torch``, and
   import every third-party package the command cannot do without (torch, numba, scipy.ndimage,
   PIL; trimesh and scipy.spatial are no longer loaded for a .ply/.obj CAD in render mode): the
   floor the command stands on;
@@ -49,6 +50,10 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET_S = 3.0  # issue #28: median wall of a fresh `sufleca align` on 2 cores
 FLOOR_IMPORTS = "import torch, numba, scipy.ndimage, PIL.Image"
 SUFLECA = [sys.executable, "-m", "sufleca"]
+# The baseline in the same run: the command as it ran before the collector was paused for one-shot
+# commands and the heap frozen before exit (the same main(), the collector running throughout).
+COLLECTOR_ON = [sys.executable, "-c", "import sys, sufleca.cli as c; c.ONE_SHOT_COMMANDS = frozenset(); "
+                "sys.exit(c.main(sys.argv[1:]))"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -142,7 +147,7 @@ def child(out_json: str, argv: list[str]) -> int:
     _install_hooks(timers)
     from sufleca.cli import main
 
-    rc = main(argv)
+    rc = main(argv, exiting=True)  # as the console script runs it
     total = time.perf_counter() - t0
     from sufleca.warmup import kernel_report, kernels
 
@@ -241,11 +246,12 @@ def print_table(res: dict) -> None:
     print(f"fresh `sufleca align`, one instance ({res['instance']}), {res['runs']} runs, "
           f"{res['cpus']} CPUs, load average {res['load_avg_before']:.2f} before")
     print(f"{'process':<44}{'median s':>10}{'min s':>8}{'max s':>8}{'CPU s':>8}")
-    rows = [("sufleca align", a), ("baseline: python -c pass", f["python"]),
+    rows = [("sufleca align", a), ("baseline: align, collector running", res["align_collector_running"]), ("baseline: python -c pass", f["python"]),
             ("baseline: import torch", f["import torch"]), (f"baseline: {FLOOR_IMPORTS[7:]}", f["needed imports"])]
     for name, r in rows:
         w = r["wall_s"]
         print(f"{name[:43]:<44}{w['median']:>10.2f}{w['min']:>8.2f}{w['max']:>8.2f}{r['cpu_s']['median']:>8.2f}")
+    print(f"ratio to the collector-running baseline: {res['ratio_to_collector_running']:.2f}")
     print(f"target: median <= {TARGET_S:.1f} s -> {'met' if a['wall_s']['median'] <= TARGET_S else 'NOT met'}; "
           f"first run (builds the render pool) {res['first_run_s']:.2f} s")
     p = res["phases"]
@@ -283,10 +289,13 @@ def main() -> int:
         load0 = os.getloadavg()[0]
         res: dict = {"runs": args.runs, "cpus": os.cpu_count(), "load_avg_before": load0, "target_s": TARGET_S,
                      "instance": Path(argv[argv.index("--cad") + 1]).stem, "first_run_s": first}
-        timed = repeat({"align": SUFLECA + argv, "python": [sys.executable, "-c", "pass"],
+        timed = repeat({"align": SUFLECA + argv, "align, collector running": COLLECTOR_ON + argv, "python": [sys.executable, "-c", "pass"],
                         "import torch": [sys.executable, "-c", "import torch"],
                         "needed imports": [sys.executable, "-c", FLOOR_IMPORTS]}, args.runs)
         res["align"] = timed.pop("align")
+        res["align_collector_running"] = timed.pop("align, collector running")
+        res["ratio_to_collector_running"] = (res["align"]["wall_s"]["median"]
+                                             / res["align_collector_running"]["wall_s"]["median"])
         res["floor"] = timed
         res["align_stages_ms"] = json.loads((tmp / "out" / "result.json").read_text())["timings_ms"]
         phases_json = tmp / "phases.json"

@@ -1,6 +1,7 @@
 """Pictures of results: label placement, scenes with nothing to show."""
 
 import numpy as np
+from scipy import ndimage
 
 from sufleca.viz import export_scene, label_anchor
 
@@ -16,6 +17,20 @@ def test_label_anchor_lies_inside_an_l_shaped_silhouette():
     assert not sil[10, 109]  # the top-right bbox corner: where a corner label would float
     assert 60 <= v < 90  # the centre of the widest part, the foot
     assert label_anchor(np.zeros((5, 5), bool)) is None
+
+
+def test_label_anchor_on_the_bounding_box_is_the_whole_image_anchor():
+    """Random blobs, some touching the image border: the anchor found on the silhouette's bounding
+    box is the pixel the whole image's distance transform picks (ties to the first in row-major order)."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        sil = ndimage.binary_dilation(rng.random((60, 80)) < 0.002, iterations=int(rng.integers(1, 9)))
+        sil[rng.integers(0, 60), :] |= trial % 4 == 0  # a full-width stripe now and then: ties, borders
+        if not sil.any():
+            continue
+        dist = ndimage.distance_transform_edt(np.pad(sil, 1))[1:-1, 1:-1]
+        v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        assert label_anchor(sil) == (int(u), int(v))
 
 
 def test_export_scene_with_nothing_writes_nothing(tmp_path):

@@ -32,12 +32,19 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0])
 def label_anchor(silhouette: np.ndarray) -> tuple[int, int] | None:
     """The pixel ``(u, v)`` of a (H,W) bool silhouette farthest from its border (the centre of its
     widest part), where a label sits on the object whatever its shape; None when it is empty.
-    Ties go to the first pixel in row-major order."""
-    if not silhouette.any():
+    Ties go to the first pixel in row-major order.
+
+    The distance transform runs on the silhouette's bounding box with a one-pixel empty border:
+    the same distances as over the whole image (every pixel outside the box is empty, and the
+    border is at most as far as any of them), at a fraction of the cost for a small object."""
+    rows, cols = np.flatnonzero(silhouette.any(axis=1)), np.flatnonzero(silhouette.any(axis=0))
+    if not len(rows):
         return None
-    dist = ndimage.distance_transform_edt(np.pad(silhouette, 1))[1:-1, 1:-1]
+    v0, u0 = rows[0], cols[0]
+    box = silhouette[v0:rows[-1] + 1, u0:cols[-1] + 1]
+    dist = ndimage.distance_transform_edt(np.pad(box, 1))[1:-1, 1:-1]
     v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    return int(u), int(v)
+    return int(u0 + u), int(v0 + v)
 
 
 def overlay(image: np.ndarray, camera: Camera, objects: Sequence[tuple[Mesh, Transform9D]], *,

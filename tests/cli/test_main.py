@@ -64,3 +64,54 @@ def test_a_command_that_cannot_import_is_named(monkeypatch, capsys):
     assert main(["eval", "scan2cad"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "eval" in err[0] and "missing_dep" in err[0]
+
+
+def _record_collector(monkeypatch, module_name: str, seen: list, *, error: bool = False):
+    """Replace a command's ``run`` by one that records whether the garbage collector is running."""
+    import gc
+    import importlib
+
+    from sufleca.errors import SuflecaError
+
+    def run(args):
+        seen.append(gc.isenabled())
+        if error:
+            raise SuflecaError("bad input")
+        return 0
+
+    monkeypatch.setattr(importlib.import_module(f"sufleca.cli.{module_name}"), "run", run)
+
+
+def test_one_shot_commands_run_with_the_collector_paused_and_restore_it(monkeypatch, tmp_path, capsys):
+    """align (one-shot) runs with the cyclic collector paused, predict (a dataset run) with it
+    running; after either, also after an error, the collector is as it was and nothing is frozen."""
+    import gc
+
+    from sufleca.cli import ONE_SHOT_COMMANDS
+
+    assert {"align", "demo"} <= ONE_SHOT_COMMANDS and "predict" not in ONE_SHOT_COMMANDS
+    seen: list[bool] = []
+    _record_collector(monkeypatch, "align", seen, error=True)
+    frozen = gc.get_freeze_count()
+    assert gc.isenabled()
+    assert main(["align", "--image", "a.png", "--depth", "d.png", "--mask", "m.png", "--intrinsics", "k.json",
+                 "--cad", "c.ply", "--out", str(tmp_path / "o")]) == 2
+    assert "bad input" in capsys.readouterr().err
+    _record_collector(monkeypatch, "predict", seen)
+    main(["predict", "--data", str(tmp_path), "--out", str(tmp_path / "p.csv")])
+    assert seen == [False, True]
+    assert gc.isenabled() and gc.get_freeze_count() == frozen
+
+
+def test_the_console_script_freezes_the_heap_before_the_exit(monkeypatch, tmp_path):
+    """main(exiting=True), what ``entry`` runs: every object frozen on the way out (the interpreter's
+    last collection then has nothing to walk), the collector itself left running."""
+    import gc
+
+    seen: list[bool] = []
+    _record_collector(monkeypatch, "predict", seen)
+    try:
+        assert main(["predict", "--data", str(tmp_path), "--out", str(tmp_path / "p.csv")], exiting=True) == 0
+        assert gc.get_freeze_count() > 0 and gc.isenabled() and seen == [True]
+    finally:
+        gc.unfreeze()
