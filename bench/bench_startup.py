@@ -52,8 +52,8 @@ FLOOR_IMPORTS = "import torch, numba, scipy.ndimage, PIL.Image"
 SUFLECA = [sys.executable, "-m", "sufleca"]
 # The baseline in the same run: the command as it ran before the collector was paused for one-shot
 # commands and the heap frozen before exit (the same main(), the collector running throughout).
-COLLECTOR_ON = [sys.executable, "-c", "import sys, sufleca.cli as c; c.ONE_SHOT_COMMANDS = frozenset(); "
-                "sys.exit(c.main(sys.argv[1:]))"]
+COLLECTOR_ON = [sys.executable, "-c", ("import sys, sufleca.cli as c; c.ONE_SHOT_COMMANDS = frozenset(); "
+                                       "sys.exit(c.main(sys.argv[1:]))")]
 
 
 # --------------------------------------------------------------------------------------------
