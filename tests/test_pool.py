@@ -286,6 +286,24 @@ def test_surface_is_every_views_valid_points_once(pool):
     assert pool.surface_cad is surface  # cached: the pipeline asks for it once per alignment
 
 
+def test_match_points_are_the_views_fps_subset_computed_once(pool):
+    """At most n of a view's matching points: its FPS subset (the seed's start) when it has more,
+    all of them otherwise; the same read-only arrays on the next call."""
+    v = int(np.argmax(pool.n_match))
+    _, xyz, desc = pool.view(v)
+    n = len(xyz) // 2
+    sub_xyz, sub_desc = pool.match_points(v, n, seed=5)
+    keep = fps(xyz, n, seed=5)
+    assert len(keep) == n and np.array_equal(sub_xyz, xyz[keep]) and np.array_equal(sub_desc, desc[keep])
+    again = pool.match_points(v, n, seed=5)
+    assert again[0] is sub_xyz and again[1] is sub_desc
+    assert not sub_xyz.flags.writeable and not sub_desc.flags.writeable
+    assert not np.array_equal(pool.match_points(v, n, seed=6)[0], sub_xyz)  # another seed, another start
+    all_xyz, all_desc = pool.match_points(v, len(xyz) + 1, seed=5)
+    assert np.array_equal(all_xyz, xyz) and np.array_equal(all_desc, desc)
+    assert xyz.flags.writeable  # the pool's own arrays are untouched
+
+
 @pytest.mark.parametrize("factor", [1000.0, 0.004])
 def test_pool_of_a_cad_in_other_units_is_not_empty(featurizer, renderer, factor):
     """near/far widen with the object: a CAD in millimetres (or a tiny one) still renders every view."""

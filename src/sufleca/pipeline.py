@@ -533,12 +533,10 @@ class Aligner:
     def _match(self, inst: _Instance, view: int) -> Correspondences:
         """Step 6: mutual k-NN (``matcher``) between the target descriptors and at most
         ``n_source_points`` of the view's matching points (an FPS of them, seed ``sampling.seed``:
-        the pool's stored order starts elsewhere, so this is not its prefix)."""
+        the pool's stored order starts elsewhere, so this is not its prefix; computed once per pool
+        view, ``RenderPool.match_points``)."""
         cfg = self.config
-        _, src_xyz, src_desc = inst.pool.view(view)
-        if len(src_xyz) > cfg.n_source_points:
-            keep = fps(src_xyz, cfg.n_source_points, seed=cfg.sampling.seed)
-            src_xyz, src_desc = src_xyz[keep], src_desc[keep]
+        src_xyz, src_desc = inst.pool.match_points(view, cfg.n_source_points, cfg.sampling.seed)
         return match(inst.desc, src_desc, inst.targets, src_xyz, cfg.matcher)
 
     def _filter(self, corr: Correspondences) -> tuple[Correspondences, FilterInfo]:

@@ -147,6 +147,29 @@ class RenderPool:
         ns, nm = int(self.n_select[v]), int(self.n_match[v])
         return self.select_desc[v, :ns], self.match_xyz_cad[v, :nm], self.match_desc[v, :nm]
 
+    def match_points(self, v: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """View ``v``'s ``(match_xyz_cad (m,3), match_desc (m,D))`` valid rows, at most ``n`` of them:
+        when the view has more, an FPS of its points (first sample from ``seed``), rows in FPS order.
+
+        Computed once per ``(v, n, seed)`` and kept with the pool (every instance aligned with this
+        CAD, in every frame, asks for the same subset); the arrays are read-only.
+        """
+        key = (int(v), int(n), int(seed))
+        if key not in self._match_subsets:
+            _, xyz, desc = self.view(v)
+            if len(xyz) > n:
+                keep = fps(xyz, n, seed=seed)
+                xyz, desc = xyz[keep], desc[keep]
+            else:
+                xyz, desc = xyz.copy(), desc.copy()
+            xyz.flags.writeable = desc.flags.writeable = False
+            self._match_subsets[key] = (xyz, desc)
+        return self._match_subsets[key]
+
+    @functools.cached_property
+    def _match_subsets(self) -> dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]]:
+        return {}
+
     @functools.cached_property
     def surface_cad(self) -> np.ndarray:
         """The CAD surface as the pool saw it: every view's valid, finite ``match_xyz_cad`` rows (M,3)
