@@ -32,7 +32,7 @@ from ..errors import SuflecaError
 COMMAND_MODULES = ("demo", "align", "predict", "fuse", "pool", "data", "train", "eval", "bench", "index",
                    "retrieve", "view", "depth")
 # Commands that do one bounded piece of work in one process: the garbage collector pauses while they run.
-ONE_SHOT_COMMANDS = frozenset({"align", "demo"})
+ONE_SHOT_COMMANDS = frozenset({"align", "demo", "retrieve"})
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
