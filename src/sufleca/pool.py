@@ -152,7 +152,8 @@ class RenderPool:
         when the view has more, an FPS of its points (first sample from ``seed``), rows in FPS order.
 
         Computed once per ``(v, n, seed)`` and kept with the pool (every instance aligned with this
-        CAD, in every frame, asks for the same subset); the arrays are read-only.
+        CAD, in every frame, asks for the same subset; at most half a view's rows at the defaults, 1024 of
+        2048); the arrays are read-only.
         """
         key = (int(v), int(n), int(seed))
         if key not in self._match_subsets:
@@ -161,7 +162,7 @@ class RenderPool:
                 keep = fps(xyz, n, seed=seed)
                 xyz, desc = xyz[keep], desc[keep]
             else:
-                xyz, desc = xyz.copy(), desc.copy()
+                xyz, desc = xyz.view(), desc.view()  # read-only views of the pool's rows, no copy
             xyz.flags.writeable = desc.flags.writeable = False
             self._match_subsets[key] = (xyz, desc)
         return self._match_subsets[key]
