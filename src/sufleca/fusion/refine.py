@@ -183,11 +183,13 @@ def depth_scale_update(ev: FrameEvidence, rendered: np.ndarray | None) -> float:
 
 
 def _rescale(mesh: Mesh, T_world_from_cad: Transform9D, evidence: Sequence[FrameEvidence], renders: list,
-             cfg: RenderCompareConfig) -> tuple[list[FrameEvidence], JointScore, list]:
+             cfg: RenderCompareConfig) -> tuple[list[FrameEvidence], JointScore, list] | None:
     """The evidence with every frame's depth scale re-estimated at the pose (``depth_scale_update``),
-    its joint score and renders."""
-    moved = [ev.rescaled(depth_scale_update(ev, None if out is None else out.depth), cfg)
-             for ev, out in zip(evidence, renders)]
+    its joint score and renders; None when no frame's scale moves (the score would be the current one)."""
+    factors = [depth_scale_update(ev, None if out is None else out.depth) for ev, out in zip(evidence, renders)]
+    if all(c == 1.0 for c in factors):
+        return None
+    moved = [ev if c == 1.0 else ev.rescaled(c, cfg) for ev, c in zip(evidence, factors)]
     score, outs = joint_score(mesh, T_world_from_cad, moved, cfg)
     return moved, score, outs
 
@@ -203,8 +205,9 @@ def refine_object(mesh: Mesh, T_world_from_cad: Transform9D, evidence: Sequence[
     start, renders_out = joint_score(mesh, best_T, evidence, cfg)
     best, n_renders, steps = start, len(evidence), 0
     for r in range(int(rounds)):
-        if free_depth_scales:
-            moved, score, outs = _rescale(mesh, best_T, evidence, renders_out, cfg)
+        rescaled = _rescale(mesh, best_T, evidence, renders_out, cfg) if free_depth_scales else None
+        if rescaled is not None:
+            moved, score, outs = rescaled
             n_renders += len(evidence)
             if score.mean > best.mean + 1e-9:
                 evidence, best, renders_out = moved, score, outs
