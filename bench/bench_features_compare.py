@@ -94,11 +94,13 @@ def main() -> None:
     out = Path(args.out)
     result = json.loads(out.read_text()) if out.is_file() else {}
     models = {"rgb": None, "rgbn": args.rgbn}
+    command = ("OMP_WAIT_POLICY=PASSIVE python bench/bench_features_compare.py --rgbn "
+               + (args.rgbn if not Path(args.rgbn).is_absolute() else Path(args.rgbn).name))
     for name, model in models.items():
         if args.only in (None, name):
             result[name] = run_model(name, model, Path(args.work), args.val, args.limit)
-    result["command"] = ("OMP_WAIT_POLICY=PASSIVE python bench/bench_features_compare.py --rgbn "
-                         + (args.rgbn if not Path(args.rgbn).is_absolute() else Path(args.rgbn).name))
+            result[name]["command"] = command + (f" --only {name}" if args.only else "")  # what made this entry
+    result["command"] = command
     keys = ("val_noc_error", "val_noc_object_median", "val_turn_share", "mono_inst", "clean_inst",
             "real_assets_inst", "retrieval_top5", "train_minutes")
     print(f"{'':22} {'rgb':>8} {'rgbn':>8} {'rgbn-rgb':>9}")
