@@ -40,6 +40,36 @@ def test_transform_rejects_bad():
         Transform9D(np.eye(3), np.array([0, np.nan, 0]), np.ones(3))
 
 
+def test_transform_rotation_check_matches_its_definition():
+    """R is accepted exactly when np.allclose(R R^T, I, atol=1e-5) and det R >= 0, also within a
+    hair of the tolerance (perturbed rotations, reflections, rescaled rotations)."""
+    rng = np.random.default_rng(3)
+    accepted = rejected = 0
+    for i in range(3000):
+        q = rng.normal(size=4)
+        w, x, y, z = q / np.linalg.norm(q)
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        kind = i % 4
+        if kind == 1:
+            R = R + rng.normal(0, 10 ** rng.uniform(-7, -4.5), (3, 3))
+        elif kind == 2:
+            R = R * np.array([1, 1, -1])
+        elif kind == 3:
+            R = R * (1 + rng.normal(0, 1e-5))
+        expected = np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) >= 0
+        try:
+            Transform9D(R, np.zeros(3), np.ones(3))
+            ok = True
+        except InputError:
+            ok = False
+        assert ok == expected, (i, R)
+        accepted += ok
+        rejected += not ok
+    assert accepted > 1000 and rejected > 1000
+
+
 def test_observation_shape_checks():
     cam = Camera(50, 50, 15.5, 11.5, 32, 24)
     img = np.zeros((24, 32, 3), np.uint8)

@@ -21,9 +21,23 @@ def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.flo
     if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
         want = "x".join("N" if s is None else str(s) for s in shape)
         raise InputError(f"{name}: expected shape {want}, got {arr.shape}")
-    if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise InputError(f"{name}: contains NaN or inf")
     return arr
+
+
+def _is_rotation(rows: list[list[float]], atol: float = 1e-5) -> bool:
+    """Whether the 3x3 ``rows`` (finite floats) make a rotation: every entry of R R^T within
+    ``atol`` of the identity (as ``np.allclose(R @ R.T, I, atol=atol)``, whose relative term is 0
+    off the diagonal and 1e-5 on it) and det R >= 0."""
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    tol_diag = atol + 1e-5
+    if abs(a * a + b * b + c * c - 1.0) > tol_diag or abs(d * d + e * e + f * f - 1.0) > tol_diag \
+            or abs(g * g + h * h + i * i - 1.0) > tol_diag:
+        return False
+    if abs(a * d + b * e + c * f) > atol or abs(a * g + b * h + c * i) > atol or abs(d * g + e * h + f * i) > atol:
+        return False
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) >= 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,12 +146,15 @@ class Transform9D:
     s: np.ndarray
 
     def __post_init__(self) -> None:
+        # Made thousands of times per instance (every RANSAC refit and turned hypothesis): the
+        # checks run on Python floats, which costs a tenth of the same checks in numpy.
         R = _as_array("R", self.R, (3, 3))
         t = _as_array("t", self.t, (3,))
         s = _as_array("s", self.s, (3,))
-        if np.any(s <= 0):
-            raise InputError(f"s: scales must be > 0, got {s.tolist()}")
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+        s0, s1, s2 = s.tolist()
+        if not (s0 > 0 and s1 > 0 and s2 > 0):
+            raise InputError(f"s: scales must be > 0, got {[s0, s1, s2]}")
+        if not _is_rotation(R.tolist()):
             raise InputError("R: not a rotation matrix (R R^T != I or det < 0)")
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
