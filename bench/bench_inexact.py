@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,8 @@ TRY_VARIANTS: list[Variant] = [
             description="the silhouette agreement weighted twice (the outline depends less on the shape's details)"),
     Variant("depth_half", {"verify": {"render": {"depth_weight": 0.5}}},
             description="the depth agreement weighted half (another shape's depth agrees less whatever the pose)"),
+    Variant("no_support", {"verify": {"support": {"enabled": False}}},
+            description="the verified pose without being set down on the surface under the object"),
 ]
 
 
@@ -297,7 +300,7 @@ def main() -> None:
         excluded = retrieval_excluded(ROOT / "bench" / "results" / "retrieval_verified.json")
         if excluded:
             result["retrieval_true_cad_excluded"] = excluded
-    cmd = "python bench/bench_inexact.py" + (" --val" if args.val else "")
+    cmd = " ".join(["python bench/bench_inexact.py", *sys.argv[1:]])  # as run (--val, --variants, --out)
     for flag, value in (("--splits", args.splits), ("--variants", args.variants), ("--limit", args.limit)):
         if value:
             cmd += f" {flag} " + (" ".join(value) if isinstance(value, list) else str(value))

@@ -404,6 +404,66 @@ class ExtentConfig(ConfigBase):
         check_field(self.max_change >= 1, n, "max_change", self.max_change, "must be >= 1")
 
 
+SUPPORT_MODES = ("shift", "stretch", "auto")
+
+
+@dataclasses.dataclass(frozen=True)
+class SupportConfig(ConfigBase):
+    """The verified box set down on the surface it stands on (``geometry.support``, our addition, for
+    CADs that are another instance of the category): the height of the first horizontal surface
+    under the object, read from the depth map around it along the scene's up (given as
+    ``Observation.up_cam``, else estimated from the depth map, ``geometry.gravity``, without turning
+    on the upright prior), and the box's bottom put on it when it lies within ``max_snap`` metres and
+    the box is tilted by at most ``max_tilt_deg``. ``mode``: "shift" moves the box along up,
+    "stretch" moves only its bottom (scale along the CAD's up axis, within ``max_change``), "auto"
+    stretches when the object's top is seen at the box's top (within ``top_tolerance`` metres) and
+    shifts otherwise. The rest sets the surface search: every ``stride``-th pixel outside the mask,
+    horizontally within ``radius_factor`` times the object's footprint radius plus ``radius_margin``
+    metres, from ``max_drop`` below to ``max_rise`` above the object's lowest seen point
+    (``low_percentile``), heights binned by ``bin_m`` metres; a surface needs ``min_points`` pixels and
+    ``min_peak_ratio`` times the mean bin count. Chosen on val with exact and inexact CADs
+    (docs/method.md, step 12)."""
+
+    enabled: bool = True
+    mode: str = "auto"
+    max_snap: float = 0.3
+    max_tilt_deg: float = 15.0
+    max_change: float = 1.5
+    top_tolerance: float = 0.05
+    stride: int = 4
+    low_percentile: float = 2.0
+    radius_factor: float = 1.5
+    radius_margin: float = 0.3
+    max_drop: float = 0.5
+    max_rise: float = 0.05
+    bin_m: float = 0.02
+    min_points: int = 40
+    min_peak_ratio: float = 3.0
+
+    def __post_init__(self) -> None:
+        n = type(self).__name__
+        check_field(self.mode in SUPPORT_MODES, n, "mode", self.mode, f"must be one of {SUPPORT_MODES}")
+        for f in ("max_snap", "top_tolerance", "radius_factor", "radius_margin", "max_drop", "max_rise"):
+            check_field(getattr(self, f) >= 0, n, f, getattr(self, f), "must be >= 0")
+        check_field(0 <= self.max_tilt_deg <= 90, n, "max_tilt_deg", self.max_tilt_deg, "must be in [0, 90]")
+        check_field(self.max_change >= 1, n, "max_change", self.max_change, "must be >= 1")
+        check_field(self.stride >= 1, n, "stride", self.stride, "must be >= 1")
+        check_field(0 <= self.low_percentile < 50, n, "low_percentile", self.low_percentile, "must be in [0, 50)")
+        check_field(self.bin_m > 0, n, "bin_m", self.bin_m, "must be > 0")
+        check_field(self.min_points >= 1, n, "min_points", self.min_points, "must be >= 1")
+        check_field(self.min_peak_ratio >= 0, n, "min_peak_ratio", self.min_peak_ratio, "must be >= 0")
+
+    def height_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``geometry.support.support_height``."""
+        return {f: getattr(self, f) for f in ("stride", "low_percentile", "radius_factor", "radius_margin", "max_drop",
+                                              "max_rise", "bin_m", "min_points", "min_peak_ratio")}
+
+    def rest_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``geometry.support.rest_on_support``."""
+        return {f: getattr(self, f) for f in ("mode", "max_snap", "max_tilt_deg", "max_change", "low_percentile",
+                                              "top_tolerance")}
+
+
 @dataclasses.dataclass(frozen=True)
 class VerifyConfig(ConfigBase):
     """Verification of the pose over several hypotheses (docs/method.md step 10), our addition to
@@ -436,6 +496,7 @@ class VerifyConfig(ConfigBase):
     render: RenderCompareConfig = dataclasses.field(default_factory=RenderCompareConfig)
     points: PointAgreementConfig = dataclasses.field(default_factory=PointAgreementConfig)
     extent: ExtentConfig = dataclasses.field(default_factory=ExtentConfig)
+    support: SupportConfig = dataclasses.field(default_factory=SupportConfig)
 
     def __post_init__(self) -> None:
         n = type(self).__name__

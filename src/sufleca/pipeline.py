@@ -29,6 +29,7 @@ from .config import AlignerConfig
 from .errors import InputError
 from .geometry.cleaning import LiftResult, lift_and_clean
 from .geometry.extent import cover_observed_extent
+from .geometry.support import rest_on_support, support_height
 from .geometry.fit_score import PoseUncertainty, fit_score, pose_covariance
 from .geometry.gravity import estimate_up
 from .geometry.resize import ResizedFrame, resize_frame, size_within_budget
@@ -117,7 +118,9 @@ class _Instance:
     observation's render-and-compare target (``verification.render_target``), made once for the
     candidate CADs of ``align_candidates`` (None: ``verify`` makes it); candidates: whether the
     instance's CADs are compared (``align_candidates`` with more than one: the refinement ends by
-    ``verify.candidates_min_gain``)."""
+    ``verify.candidates_min_gain``); up_support: the scene's up (3,) camera frame for step 12
+    (``obs.up_cam``, else estimated; None when unknown or step 12 is off), support_m: the height
+    along it of the surface under the object (step 1's points; None when none was found)."""
 
     obs: Observation
     timer: _Timer
@@ -135,6 +138,8 @@ class _Instance:
     fits: dict[int, _ViewFit] = dataclasses.field(default_factory=dict)
     target: Any = None
     candidates: bool = False
+    up_support: np.ndarray | None = None
+    support_m: float | None = None
 
     def fork(self) -> _Instance:
         """The same instance with its own timer (``_Timer.fork``) and fits, for one more candidate CAD."""
@@ -208,6 +213,7 @@ class Aligner:
     9     ``_fit_score``       fit score and pose uncertainty over the inliers
     10    ``_verify``          ``verification.verify`` over the fits of the ranked views
     11    ``_extent_refit``    the verified pose's box grown to the observed extent
+    12    ``_rest_on_support`` the box's bottom set on the surface under the object
     ====  ===================  ==========================================================
 
     ``_fit_view`` runs steps 6-9 on one view, ``_verify_views`` those of the ranked views not fitted
@@ -264,6 +270,7 @@ class Aligner:
         scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
         if up_cam is None and self._wants_up() and masks:
             up_cam = estimate_up(depth, camera)  # once per image: the scene's up, for the upright prior
+        up_support = self._support_up(up_cam, depth, camera) if masks else None
         observations = [Observation(image, depth, m, camera, s, up_cam) for m, s in zip(masks, scores)]
         fmap = None
         fmap_ms = 0.0
@@ -276,7 +283,7 @@ class Aligner:
             fmap_ms = (time.perf_counter() - t0) * 1e3 / len(observations)
         results = []
         for obs, cad in zip(observations, cads):
-            seen = self._observe(obs, fmap)
+            seen = self._observe(obs, fmap, up_support)
             res = seen if isinstance(seen, AlignmentResult) else self._align_cad(seen, self._mesh(cad))
             res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + fmap_ms
             res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + fmap_ms
@@ -302,7 +309,7 @@ class Aligner:
             obs = dataclasses.replace(obs, image=image, depth=depth, mask=masks[0], camera=camera)
         if obs.up_cam is None and self._wants_up():
             obs = dataclasses.replace(obs, up_cam=estimate_up(obs.depth, obs.camera))
-        seen = self._observe(obs, None)
+        seen = self._observe(obs, None, self._support_up(obs.up_cam, obs.depth, obs.camera))
         vcfg = self.config.verify
         render = vcfg.active and vcfg.mode == "render"
         if isinstance(seen, AlignmentResult):
@@ -335,6 +342,14 @@ class Aligner:
         v = self.config.verify
         return v.active and v.mode == "render" and v.render.upright
 
+    def _support_up(self, up_cam: np.ndarray | None, depth: np.ndarray, camera: Camera) -> np.ndarray | None:
+        """The scene's up for step 12 (once per image): ``up_cam`` when given, else estimated from
+        the depth map (which does not turn on the upright prior); None when step 12 is off."""
+        v = self.config.verify
+        if not (v.active and v.support.enabled):
+            return None
+        return up_cam if up_cam is not None else estimate_up(depth, camera)
+
     def _within_budget(self, image: np.ndarray, depth: np.ndarray, masks: Sequence[np.ndarray],
                        camera: Camera) -> tuple[ResizedFrame, ResizeNote | None]:
         """The frame at the resolution ``config.max_pixels`` allows (``geometry.resize``) and the
@@ -360,16 +375,18 @@ class Aligner:
         return self._meshes[key]
 
     # ------------------------------------------------------------------ per instance: steps 1, 3, 4
-    def _observe(self, obs: Observation, fmap: Any) -> _Instance | AlignmentResult:
-        """Steps 1, 3 and 4 of one instance (shared by its candidate CADs); the failure result when
+    def _observe(self, obs: Observation, fmap: Any, up_support: np.ndarray | None = None) -> _Instance | AlignmentResult:
+        """Steps 1, 3 and 4 of one instance (shared by its candidate CADs), and the height of the
+        surface under it for step 12 (along ``up_support``, when given); the failure result when
         too few points remain after step 1."""
-        inst = _Instance(obs, _Timer())
+        inst = _Instance(obs, _Timer(), up_support=up_support)
         inst.lifted = self._lift(inst)
         if inst.lifted.status is not None:
             inst.timer.lap("featurize")
             return self._result(inst, status=inst.lifted.status,
                                 message=f"{inst.lifted.n_mask_pixels} mask pixels, {len(inst.lifted.X_cam)} "
                                         "valid points after cleaning")
+        inst.support_m = self._support(inst)
         inst.targets, inst.target_pixels = self._sample(inst)
         inst.desc = self._describe(inst, fmap)
         inst.timer.lap("featurize")
@@ -378,6 +395,16 @@ class Aligner:
     def _lift(self, inst: _Instance) -> LiftResult:
         """Step 1: lift the masked depth to camera-frame points and clean them (``lift``)."""
         return lift_and_clean(inst.obs.depth, inst.obs.mask, inst.obs.camera, self.config.lift)
+
+    def _support(self, inst: _Instance) -> float | None:
+        """For step 12: the height of the surface under the object along ``inst.up_support``
+        (``geometry.support.support_height``), None without an up direction or a surface."""
+        if inst.up_support is None:
+            return None
+        assert inst.lifted is not None
+        obs = inst.obs
+        return support_height(obs.depth, obs.camera, obs.mask, inst.lifted.X_cam, inst.up_support,
+                              **self.config.verify.support.height_kwargs())
 
     def _sample(self, inst: _Instance) -> tuple[np.ndarray, np.ndarray]:
         """Step 3: the FPS-ordered target points (N,3) camera frame and their pixels (N,2); the
@@ -494,7 +521,8 @@ class Aligner:
         if outcome is None or outcome.view is None:
             return self._result(inst, fits[0], verification=outcome)
         source = next(f for f in fits if f.view == outcome.view)
-        return self._result(inst, source, verification=outcome, pose=self._extent_refit(inst, outcome.T_cam_from_cad))
+        pose = self._rest_on_support(inst, self._extent_refit(inst, outcome.T_cam_from_cad))
+        return self._result(inst, source, verification=outcome, pose=pose)
 
     def _extent_refit(self, inst: _Instance, T_cam_from_cad: Transform9D) -> Transform9D:
         """Step 11: the verified pose's box grown to cover the observed extent (``verify.extent``,
@@ -504,6 +532,15 @@ class Aligner:
             return T_cam_from_cad
         return cover_observed_extent(T_cam_from_cad, inst.lifted.X_cam, np.asarray(inst.mesh.bounds),
                                      percentile=ecfg.percentile, max_change=ecfg.max_change)
+
+    def _rest_on_support(self, inst: _Instance, T_cam_from_cad: Transform9D) -> Transform9D:
+        """Step 12: the box's bottom set on the surface under the object (``verify.support``,
+        ``geometry.support.rest_on_support``); unchanged without a surface or when it is off."""
+        if inst.support_m is None or inst.up_support is None:
+            return T_cam_from_cad
+        assert inst.mesh is not None and inst.lifted is not None
+        return rest_on_support(T_cam_from_cad, np.asarray(inst.mesh.bounds), inst.mesh.up, inst.up_support,
+                               inst.support_m, inst.lifted.X_cam, **self.config.verify.support.rest_kwargs())
 
     # ------------------------------------------------------------------ per view: steps 6-9
     def _fit_view(self, inst: _Instance, view: int) -> _ViewFit:
@@ -569,6 +606,8 @@ class Aligner:
             d["pool_ms"] = inst.pool_ms
         if inst.view_scores is not None:
             d["view_scores"] = [float(x) for x in inst.view_scores]
+        if inst.support_m is not None:
+            d["support_m"] = float(inst.support_m)
         if fit is None:
             return d
         d["n_matches"] = fit.n_matches
