@@ -326,3 +326,41 @@ def test_extent_refit_grows_the_verified_pose_to_the_observed_extent(scene, alig
     lo, hi = np.asarray(narrow.bounds)
     inside = ((Y >= lo - 1e-9) & (Y <= hi + 1e-9)).mean(axis=0)
     assert np.all(inside >= 0.98 - 1e-3), inside
+
+
+def test_support_sets_the_box_down_on_the_floor_without_the_upright_prior(aligner_factory):
+    """Step 12: with a floor in view, the result is the verified (and extent-refitted) pose set down
+    on the surface ``geometry.support`` finds along the scene's up, estimated from the depth map;
+    that estimate does not turn on the upright prior (verification unchanged); disabled, the pose is
+    left as it was. The surface found is the floor the cabinet stands on."""
+    import trimesh
+
+    from sufleca.geometry.support import rest_on_support
+
+    mesh = noc_coloured(make_object("cabinet", 3).mesh)
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    lo = np.asarray(mesh.bounds)[0]
+    on_floor = Transform9D(np.eye(3), np.array([0.0, -lo[1], 0.0]), np.ones(3))  # its bottom on y = 0
+    centre = on_floor.apply(mesh.center[None])[0]
+    eye = centre + 2.6 * np.array([np.sin(0.6), 0.45, np.cos(0.6)])
+    T_cw = look_at(eye, centre, np.array([0.0, 1.0, 0.0]))
+    slab = trimesh.creation.box((12.0, 0.02, 12.0))
+    floor = Mesh(slab.vertices - np.array([0.0, 0.01, 0.0]), slab.faces, name="floor")
+    out = Renderer(640, 480).render(cam, [(floor, T_cw), (mesh, compose(T_cw, on_floor))], background=(90, 90, 90))
+    obs = Observation(out.rgb, out.depth, out.instance == 2, cam)
+    on = aligner_factory().align(obs, mesh)
+    off = aligner_factory(verify={"support": {"enabled": False}}).align(obs, mesh)
+    assert on.status == off.status == "ok"
+    assert on.verification.to_dict() == off.verification.to_dict()
+    assert "support_m" not in off.diagnostics
+    up_cam = T_cw.R @ np.array([0.0, 1.0, 0.0])
+    floor_height = float(T_cw.t @ up_cam)  # the world origin (on the floor) along up, camera frame
+    assert abs(on.diagnostics["support_m"] - floor_height) < 0.02
+    from sufleca.geometry.gravity import estimate_up
+
+    up_est = estimate_up(out.depth, cam)
+    expect = rest_on_support(off.T_cam_from_cad, np.asarray(mesh.bounds), mesh.up, up_est, on.diagnostics["support_m"],
+                             on.artifacts.X_cam)
+    np.testing.assert_allclose(on.T_cam_from_cad.matrix(), expect.matrix(), atol=1e-12)
+    bottom = on.T_cam_from_cad.apply(np.array([[mesh.center[0], lo[1], mesh.center[2]]]))[0]
+    assert abs(float(bottom @ up_est) - floor_height) < 0.03  # the box's bottom on the floor

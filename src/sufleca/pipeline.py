@@ -29,11 +29,11 @@ from .config import AlignerConfig
 from .errors import InputError
 from .geometry.cleaning import LiftResult, lift_and_clean
 from .geometry.extent import cover_observed_extent
-from .geometry.support import rest_on_support, support_height
 from .geometry.fit_score import PoseUncertainty, fit_score, pose_covariance
 from .geometry.gravity import estimate_up
 from .geometry.resize import ResizedFrame, resize_frame, size_within_budget
 from .geometry.sampling import fps
+from .geometry.support import rest_on_support, support_height
 from .matching.consistency import FilterInfo, filter_correspondences
 from .matching.matchers import match
 from .matching.view_selection import select_view

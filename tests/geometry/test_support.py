@@ -20,7 +20,7 @@ BOUNDS = np.array([[-0.3, 0.0, -0.25], [0.3, 0.8, 0.25]])  # a CAD box, origin a
 
 def _scene(objects_world):
     """Render meshes placed in a world with +Y up (floor at y = 0) from 1.5 m high, pitched down
-    25 degrees; returns the render, the camera's ``T_cam_from_world`` and the up direction (camera frame)."""
+    25 degrees; returns the render and the up direction (camera frame)."""
     T_cw = look_at(np.array([0.0, 1.5, 3.0]), np.array([0.0, 1.5 - 3.0 * np.tan(np.deg2rad(25.0)), 0.0]),
                    np.array([0.0, 1.0, 0.0]))
     objs = []
@@ -28,7 +28,7 @@ def _scene(objects_world):
         objs.append((Mesh(mesh.vertices, mesh.faces, name=f"m{len(objs)}"),
                      Transform9D(T_cw.R, T_cw.apply(np.asarray(centre, float)[None])[0], np.ones(3))))
     out = Renderer(CAM.width, CAM.height).render(CAM, objs, near=0.05, far=30.0)
-    return out, T_cw, T_cw.R @ np.array([0.0, 1.0, 0.0])
+    return out, T_cw.R @ np.array([0.0, 1.0, 0.0])
 
 
 def _floor():
@@ -42,16 +42,15 @@ def _object_points(out, index, depth=None):
 
 
 def test_the_floor_under_a_box_whose_bottom_is_hidden():
-    """A box standing on the floor with its lowest 20 cm hidden behind a low screen (35 cm) in front: the support is
-    the floor (0 in the world: -1.5 m along up from the camera), not the box's lowest seen point."""
+    """A box standing on the floor, its lower part hidden behind a 35 cm screen in front: the support
+    is the floor (0 in the world: -1.5 m along up from the camera), not the box's lowest seen point."""
     floor, fc = _floor()
     box = trimesh.creation.box((0.6, 0.8, 0.5))
     screen = trimesh.creation.box((1.2, 0.35, 0.02))
-    out, T_cw, up = _scene([(floor, fc), (box, (0.0, 0.4, 0.0)), (screen, (0.0, 0.175, 0.5))])
+    out, up = _scene([(floor, fc), (box, (0.0, 0.4, 0.0)), (screen, (0.0, 0.175, 0.5))])
     mask, X = _object_points(out, 2)
-    h_cam_origin = 0.0  # heights are X . up: the floor lies 1.5 m below the camera
-    h = support_height(out.depth, CAM, mask, X, up)
-    assert h is not None and abs(h - (h_cam_origin - 1.5)) < 0.01
+    h = support_height(out.depth, CAM, mask, X, up)  # heights are X . up: the floor is 1.5 m below the camera
+    assert h is not None and abs(h - (-1.5)) < 0.01
     assert float(np.percentile(X @ up, 2)) > -1.5 + 0.15  # the box's seen bottom is well above it
     # monocular-like depth: the same surface, within a few centimetres of the box's depth error
     noisy = degrade_depth(out.depth, DegradeConfig.preset("mono").depth, 0)
@@ -66,17 +65,23 @@ def test_a_display_on_a_desk_rests_on_the_desk():
     floor, fc = _floor()
     desk = trimesh.creation.box((1.6, 0.04, 0.8))
     display = trimesh.creation.box((0.5, 0.35, 0.05))
-    out, T_cw, up = _scene([(floor, fc), (desk, (0.0, 0.73, 0.0)), (display, (0.0, 0.75 + 0.175, -0.1))])
+    out, up = _scene([(floor, fc), (desk, (0.0, 0.73, 0.0)), (display, (0.0, 0.75 + 0.175, -0.1))])
     mask, X = _object_points(out, 3)
     h = support_height(out.depth, CAM, mask, X, up)
     assert h is not None and abs(h - (0.75 - 1.5)) < 0.01
+    # with the floor within reach too (1 m down), still the desk
+    h = support_height(out.depth, CAM, mask, X, up, max_drop=1.0)
+    assert h is not None and abs(h - (0.75 - 1.5)) < 0.01
+    # the desk's pixels left out (as if they were the object's): the floor
+    h = support_height(out.depth, CAM, mask | (out.instance == 2), X, up, max_drop=1.0)
+    assert h is not None and abs(h - (-1.5)) < 0.01
 
 
 def test_no_surface_gives_none():
     """Only a wall behind the object: no horizontal surface, no support."""
     wall = trimesh.creation.box((20.0, 20.0, 0.02))
     box = trimesh.creation.box((0.6, 0.8, 0.5))
-    out, T_cw, up = _scene([(wall, (0.0, 0.0, -2.0)), (box, (0.0, 0.4, 0.0))])
+    out, up = _scene([(wall, (0.0, 0.0, -2.0)), (box, (0.0, 0.4, 0.0))])
     mask, X = _object_points(out, 2)
     assert support_height(out.depth, CAM, mask, X, up) is None
     assert support_height(out.depth, CAM, mask, X[:5], up) is None  # too few object points
