@@ -45,7 +45,7 @@ def depth_normals(depth: np.ndarray, camera: Camera, patch: int = 24, min_valid:
     w = valid[..., None].astype(np.float64)
     mean = (X * w).sum(axis=1) / cnt[:, None]
     Y = (X - mean[:, None]) * w
-    cov = np.einsum("kpi,kpj->kij", Y, Y) / cnt[:, None, None]
+    cov = np.matmul(Y.transpose(0, 2, 1), Y) / cnt[:, None, None]  # per cell Y^T Y (einsum took a third of the time)
     evals, evecs = np.linalg.eigh(cov)
     flat = np.sqrt(np.maximum(evals[:, 0], 0)) < max_thickness * np.sqrt(np.maximum(evals[:, 1], 1e-18))
     n = evecs[flat, :, 0]
