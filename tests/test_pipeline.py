@@ -360,7 +360,7 @@ def test_support_sets_the_box_down_on_the_floor_without_the_upright_prior(aligne
 
     up_est = estimate_up(out.depth, cam)
     expect = rest_on_support(off.T_cam_from_cad, np.asarray(mesh.bounds), mesh.up, up_est, on.diagnostics["support_m"],
-                             on.artifacts.X_cam)
+                             X_obj_cam=on.artifacts.X_cam)
     np.testing.assert_allclose(on.T_cam_from_cad.matrix(), expect.matrix(), atol=1e-12)
     bottom = on.T_cam_from_cad.apply(np.array([[mesh.center[0], lo[1], mesh.center[2]]]))[0]
     assert abs(float(bottom @ up_est) - floor_height) < 0.03  # the box's bottom on the floor

@@ -540,7 +540,7 @@ class Aligner:
             return T_cam_from_cad
         assert inst.mesh is not None and inst.lifted is not None
         return rest_on_support(T_cam_from_cad, np.asarray(inst.mesh.bounds), inst.mesh.up, inst.up_support,
-                               inst.support_m, inst.lifted.X_cam, **self.config.verify.support.rest_kwargs())
+                               inst.support_m, X_obj_cam=inst.lifted.X_cam, **self.config.verify.support.rest_kwargs())
 
     # ------------------------------------------------------------------ per view: steps 6-9
     def _fit_view(self, inst: _Instance, view: int) -> _ViewFit:

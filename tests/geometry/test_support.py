@@ -114,7 +114,7 @@ def _bottom_top(T: Transform9D) -> tuple[float, float]:
 
 def test_shift_sets_the_bottom_on_the_support_and_keeps_the_rest():
     T = _upright_pose(-1.35, UP)
-    out = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, np.zeros((0, 3)), mode="shift")
+    out = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=np.zeros((0, 3)), mode="shift")
     b, t = _bottom_top(out)
     assert abs(b - (-1.5)) < 1e-9 and abs(t - (-1.5 + 0.8)) < 1e-9
     np.testing.assert_allclose(out.R, T.R)
@@ -125,7 +125,7 @@ def test_shift_sets_the_bottom_on_the_support_and_keeps_the_rest():
 def test_stretch_keeps_the_top():
     T = _upright_pose(-1.35, UP, s=(1.0, 1.1, 0.9))
     _, top = _bottom_top(T)
-    out = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, np.zeros((0, 3)), mode="stretch")
+    out = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=np.zeros((0, 3)), mode="stretch")
     b, t = _bottom_top(out)
     assert abs(b - (-1.5)) < 1e-9 and abs(t - top) < 1e-9
     assert out.s[0] == T.s[0] and out.s[2] == T.s[2] and out.s[1] > T.s[1]
@@ -135,10 +135,10 @@ def test_auto_stretches_only_when_the_top_is_seen():
     T = _upright_pose(-1.35, UP)
     _, top = _bottom_top(T)
     seen_top = np.array([[0.0, 0.0, 0.0]]) + top * UP  # points whose highest lies at the box's top
-    stretched = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, np.repeat(seen_top, 10, 0), mode="auto")
+    stretched = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=np.repeat(seen_top, 10, 0), mode="auto")
     assert abs(_bottom_top(stretched)[1] - top) < 1e-9
     low_top = np.repeat(seen_top - 0.3 * UP, 10, 0)  # the top not seen (cut or hidden): shift
-    shifted = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, low_top, mode="auto")
+    shifted = rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=low_top, mode="auto")
     np.testing.assert_allclose(shifted.s, T.s)
     assert abs(_bottom_top(shifted)[0] - (-1.5)) < 1e-9
 
@@ -146,9 +146,9 @@ def test_auto_stretches_only_when_the_top_is_seen():
 def test_left_alone_when_tilted_or_far_or_a_cad_axis_is_not_up():
     T = _upright_pose(-1.35, UP)
     tilted = Transform9D(rotation_about_axis(np.array([1.0, 0, 0]), np.deg2rad(30)) @ T.R, T.t, T.s)
-    assert rest_on_support(tilted, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, np.zeros((0, 3))) is tilted
-    assert rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.8, np.zeros((0, 3)), max_snap=0.3) is T
+    assert rest_on_support(tilted, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=np.zeros((0, 3))) is tilted
+    assert rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.8, X_obj_cam=np.zeros((0, 3)), max_snap=0.3) is T
     with pytest.raises(InputError, match="up_cad"):
-        rest_on_support(T, BOUNDS, np.array([0, 1.0, 1.0]), UP, -1.5, np.zeros((0, 3)))
+        rest_on_support(T, BOUNDS, np.array([0, 1.0, 1.0]), UP, -1.5, X_obj_cam=np.zeros((0, 3)))
     with pytest.raises(InputError, match="mode"):
-        rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, np.zeros((0, 3)), mode="drop")
+        rest_on_support(T, BOUNDS, np.array([0, 1.0, 0]), UP, -1.5, X_obj_cam=np.zeros((0, 3)), mode="drop")

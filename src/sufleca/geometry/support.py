@@ -85,7 +85,7 @@ def support_height(depth: np.ndarray, camera: Camera, mask: np.ndarray, X_obj_ca
 
 
 def rest_on_support(T: Transform9D, bounds: np.ndarray, up_cad: np.ndarray, up_cam: np.ndarray, h_support: float,
-                    X_obj_cam: np.ndarray, *, mode: str = "auto", max_snap: float = 0.3, max_tilt_deg: float = 15.0,
+                    *, X_obj_cam: np.ndarray, mode: str = "auto", max_snap: float = 0.3, max_tilt_deg: float = 15.0,
                     max_change: float = 1.5, low_percentile: float = 2.0, top_tolerance: float = 0.05) -> Transform9D:
     """``T`` (``T_cam_from_cad``) with its box's bottom set on the support at height ``h_support``
     (module doc); unchanged when the box is tilted by more than ``max_tilt_deg`` or its bottom is
