@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="accept a masked median depth outside 0.1-20 m and a CAD extent outside 0.01-20 units")
     p.add_argument("--gravity", default=None, metavar="GX,GY,GZ",
                    help="direction of gravity in the camera frame (x right, y down, z forward), e.g. 0,1,0 for a "
-                        "level camera: used by the upright prior of render-and-compare verification")
+                        "level camera: turns on the upright prior of render-and-compare verification and sets the up "
+                        "of step 12 (the box set down on the surface under it; else estimated from the depth)")
     add_model_options(p, config_help="YAML/JSON AlignerConfig overrides",
                       pool_cache_help="render pool cache folder (default: user cache)")
     p.add_argument("--out", default="align_out", help="output folder (default align_out)")
