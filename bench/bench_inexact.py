@@ -43,7 +43,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -300,8 +299,9 @@ def main() -> None:
         excluded = retrieval_excluded(ROOT / "bench" / "results" / "retrieval_verified.json")
         if excluded:
             result["retrieval_true_cad_excluded"] = excluded
-    cmd = " ".join(["python bench/bench_inexact.py", *sys.argv[1:]])  # as run (--val, --variants, --out)
-    for flag, value in (("--splits", args.splits), ("--variants", args.variants), ("--limit", args.limit)):
+    cmd = "python bench/bench_inexact.py" + (" --val" if args.val else "")
+    for flag, value in (("--splits", args.splits), ("--variants", args.variants), ("--limit", args.limit),
+                        ("--out", args.out)):
         if value:
             cmd += f" {flag} " + (" ".join(value) if isinstance(value, list) else str(value))
     result.update({"variants": {v.name: {"description": v.description, "config": dict(v.config)} for v in variants},

@@ -536,9 +536,9 @@ class Aligner:
     def _rest_on_support(self, inst: _Instance, T_cam_from_cad: Transform9D) -> Transform9D:
         """Step 12: the box's bottom set on the surface under the object (``verify.support``,
         ``geometry.support.rest_on_support``); unchanged without a surface or when it is off."""
-        if inst.support_m is None or inst.up_support is None:
+        if inst.support_m is None:
             return T_cam_from_cad
-        assert inst.mesh is not None and inst.lifted is not None
+        assert inst.mesh is not None and inst.lifted is not None and inst.up_support is not None
         return rest_on_support(T_cam_from_cad, np.asarray(inst.mesh.bounds), inst.mesh.up, inst.up_support,
                                inst.support_m, X_obj_cam=inst.lifted.X_cam, **self.config.verify.support.rest_kwargs())
 

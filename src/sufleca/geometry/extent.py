@@ -21,6 +21,15 @@ from ..errors import InputError
 from ..types import Transform9D
 
 
+def box_bounds(bounds: np.ndarray) -> np.ndarray:
+    """A CAD's box ``[min, max]`` (2,3) float64 (``Mesh.bounds``), checked: InputError unless its
+    shape is (2,3) and every side is > 0."""
+    b = np.asarray(bounds, dtype=np.float64)
+    if b.shape != (2, 3) or np.any(b[1] - b[0] <= 0):
+        raise InputError(f"bounds: expected a (2,3) box [min, max] with sides > 0, got {b.tolist()}")
+    return b
+
+
 def cover_observed_extent(T: Transform9D, X_cam: np.ndarray, bounds: np.ndarray, *, percentile: float,
                           max_change: float) -> Transform9D:
     """The pose ``T`` (``T_cam_from_cad``) with scale and translation refitted so that the CAD's box
@@ -32,9 +41,7 @@ def cover_observed_extent(T: Transform9D, X_cam: np.ndarray, bounds: np.ndarray,
     X = np.asarray(X_cam, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != 3:
         raise InputError(f"X_cam: expected an (N,3) array, got shape {X.shape}")
-    b = np.asarray(bounds, dtype=np.float64)
-    if b.shape != (2, 3) or np.any(b[1] - b[0] <= 0):
-        raise InputError(f"bounds: expected a (2,3) box [min, max] with sides > 0, got {b.tolist()}")
+    b = box_bounds(bounds)
     if not 0 <= percentile < 50:
         raise InputError(f"percentile: must lie in [0, 50), got {percentile}")
     if not max_change >= 1:

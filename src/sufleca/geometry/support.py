@@ -32,6 +32,7 @@ from ..config import SUPPORT_MODES
 from ..errors import InputError
 from ..types import Camera, Transform9D
 from .camera import lift_pixels
+from .extent import box_bounds
 
 
 def _unit(name: str, v: np.ndarray) -> np.ndarray:
@@ -93,9 +94,7 @@ def rest_on_support(T: Transform9D, bounds: np.ndarray, up_cad: np.ndarray, up_c
     one of ±x, ±y, ±z; up_cam (3,) the scene's up; X_obj_cam (N,3) the object's lifted points."""
     if mode not in SUPPORT_MODES:
         raise InputError(f"mode: {mode!r} is not one of {SUPPORT_MODES}")
-    b = np.asarray(bounds, dtype=np.float64)
-    if b.shape != (2, 3) or np.any(b[1] - b[0] <= 0):
-        raise InputError(f"bounds: expected a (2,3) box [min, max] with sides > 0, got {b.tolist()}")
+    b = box_bounds(bounds)
     ua = _unit("up_cad", up_cad)
     k = int(np.argmax(np.abs(ua)))
     if abs(abs(ua[k]) - 1.0) > 1e-9:
