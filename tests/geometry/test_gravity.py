@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from sufleca.data.degrade import DegradeConfig, degrade_depth
+from sufleca.errors import InputError
 from sufleca.geometry.gravity import depth_normals, estimate_up, tilt_deg, upright_pose
 from sufleca.geometry.transforms import random_rotation, rotation_about_axis
 from sufleca.render.mesh import Mesh
@@ -38,6 +39,20 @@ def test_up_from_a_floor(pitch, roll):
     noisy = degrade_depth(depth, DegradeConfig.preset("mono").depth, 0)
     up = estimate_up(noisy, CAM)
     assert up is not None and np.degrees(np.arccos(np.clip(up @ up_true, -1, 1))) < 5.0
+
+
+def test_subsampled_cells_give_the_full_cells_normals():
+    """stride 2 (the default) fits each cell's plane to a quarter of its pixels: on a rendered floor
+    the floor's normals are those of every pixel within a hundredth of a degree; a stride that does
+    not divide the cell is refused."""
+    depth, up_true = _floor_scene(30.0, 8.0)
+    full, sub = depth_normals(depth, CAM, stride=1), depth_normals(depth, CAM)
+    near = [n[n @ up_true > np.cos(np.deg2rad(1.0))] for n in (full, sub)]
+    assert len(near[0]) == len(near[1]) > 100 and abs(len(full) - len(sub)) <= 2
+    for n in near:
+        assert np.degrees(np.arccos(np.clip(n @ up_true, -1, 1))).max() < 0.01
+    with pytest.raises(InputError, match="stride 5"):
+        depth_normals(depth, CAM, stride=5)
 
 
 def test_no_horizontal_plane_gives_none():

@@ -18,27 +18,32 @@ IMAGE_UP_CAM = np.array([0.0, -1.0, 0.0])  # OpenCV camera: image rows grow down
 
 
 def depth_normals(depth: np.ndarray, camera: Camera, patch: int = 24, min_valid: float = 0.6,
-                  max_thickness: float = 0.3) -> np.ndarray:
+                  max_thickness: float = 0.3, stride: int = 2) -> np.ndarray:
     """Unit normals (K,3), camera frame, facing the camera, of the planar patches of a depth map.
 
     depth: (H,W) metres, 0 = invalid. The image is cut into ``patch`` x ``patch`` cells; a cell with
     at least ``min_valid`` of its pixels valid gets the least-variance direction of its lifted points
     (a plane fit, robust to per-pixel depth noise that ruins finite differences), kept when the
-    cell is flat: its smallest standard deviation is under ``max_thickness`` of the middle one.
+    cell is flat: its smallest standard deviation is under ``max_thickness`` of the middle one. Every
+    ``stride``-th pixel of a cell along each axis enters (``stride`` must divide ``patch``; 2: a
+    quarter of the pixels, a plane fit of 144 points per 24 x 24 cell).
     """
     D = np.asarray(depth, dtype=np.float64)
     if D.shape != (camera.height, camera.width):
         raise InputError(f"depth: expected ({camera.height}, {camera.width}), got {D.shape}")
+    if stride < 1 or patch % stride:
+        raise InputError(f"depth_normals: stride {stride} must be >= 1 and divide patch {patch}")
     gh, gw = camera.height // patch, camera.width // patch
     if gh == 0 or gw == 0:
         return np.zeros((0, 3))
-    D = D[: gh * patch, : gw * patch]
-    v, u = np.mgrid[0:gh * patch, 0:gw * patch]
+    v, u = np.mgrid[0:gh * patch:stride, 0:gw * patch:stride]
+    D = D[v, u]
     X = lift_pixels(u, v, D, camera)
-    valid = (D > 0).reshape(gh, patch, gw, patch).transpose(0, 2, 1, 3).reshape(gh * gw, -1)
-    X = X.reshape(gh, patch, gw, patch, 3).transpose(0, 2, 1, 3, 4).reshape(gh * gw, -1, 3)
+    p = patch // stride
+    valid = (D > 0).reshape(gh, p, gw, p).transpose(0, 2, 1, 3).reshape(gh * gw, -1)
+    X = X.reshape(gh, p, gw, p, 3).transpose(0, 2, 1, 3, 4).reshape(gh * gw, -1, 3)
     cnt = valid.sum(axis=1)
-    keep = cnt >= min_valid * patch * patch
+    keep = cnt >= min_valid * p * p
     X, valid, cnt = X[keep], valid[keep], cnt[keep]
     if len(X) == 0:
         return np.zeros((0, 3))
