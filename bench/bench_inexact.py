@@ -87,6 +87,10 @@ TRY_VARIANTS: list[Variant] = [
             description="the depth agreement weighted half (another shape's depth agrees less whatever the pose)"),
     Variant("no_support", {"verify": {"support": {"enabled": False}}},
             description="the verified pose without being set down on the surface under the object"),
+    Variant("upright", {"verify": {"render": {"upright": True}}},
+            description="the upright prior: every fit also tilted upright along the estimated scene up"),
+    Variant("upright_tilt", {"verify": {"render": {"upright": True, "tilt_weight": 0.2}}},
+            description="the upright prior with a tilt penalty (0.2 per 90 degrees)"),
 ]
 
 
