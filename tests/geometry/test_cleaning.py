@@ -75,6 +75,21 @@ def test_clean_points_known_answer():
     assert clean_points(flat, LiftConfig()).mean() > 0.99
 
 
+@pytest.mark.parametrize("grid", [8, 32, 64])
+def test_voxel_counts_by_table_and_by_occupied_voxels_agree(grid, monkeypatch):
+    """Points per voxel come from a table over the grid (up to TABLE_MAX_VOXELS) or, for a finer
+    grid, from the occupied voxels only: the same points survive either way."""
+    import sufleca.geometry.cleaning as cleaning
+
+    rng = np.random.default_rng(3)
+    X = np.concatenate([rng.normal(0, 0.05, (3000, 3)), rng.uniform(-0.5, 0.5, (300, 3))]) + [0, 0, 2.0]
+    cfg = LiftConfig(voxel_grid=grid, iqr_k=1e6, voxel_min_points=3)
+    by_table = clean_points(X, cfg)
+    monkeypatch.setattr(cleaning, "TABLE_MAX_VOXELS", 0)
+    by_voxels = clean_points(X, cfg)
+    assert 0.1 < by_table.mean() < 0.99 and np.array_equal(by_table, by_voxels)
+
+
 def test_insufficient_observation_statuses():
     depth, mask, *_ = _scene()
     empty = lift_and_clean(depth, np.zeros_like(mask), CAM, LiftConfig())

@@ -12,6 +12,7 @@ from ..types import Camera
 from .camera import lift_depth
 
 INSUFFICIENT = "insufficient_observation"
+TABLE_MAX_VOXELS = 1 << 22  # clean_points counts points per voxel by a table over grids up to this size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,8 +67,12 @@ def clean_points(X_cam: np.ndarray, cfg: LiftConfig) -> np.ndarray:
     cell = longest / g if longest > 0 else 1.0
     ijk = np.clip(np.floor((Y - lo) / cell).astype(np.int64), 0, g - 1)
     flat = (ijk[:, 0] * g + ijk[:, 1]) * g + ijk[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    keep[idx[counts[inverse] < cfg.voxel_min_points]] = False
+    if g ** 3 <= TABLE_MAX_VOXELS:  # points per voxel by a table over the grid (no sort)
+        per_point = np.bincount(flat, minlength=g ** 3)[flat]
+    else:  # a grid too fine for a table: count the occupied voxels only
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        per_point = counts[inverse]
+    keep[idx[per_point < cfg.voxel_min_points]] = False
     return keep
 
 
