@@ -18,7 +18,7 @@ IMAGE_UP_CAM = np.array([0.0, -1.0, 0.0])  # OpenCV camera: image rows grow down
 
 
 def depth_normals(depth: np.ndarray, camera: Camera, patch: int = 24, min_valid: float = 0.6,
-                  max_thickness: float = 0.3, stride: int = 2) -> np.ndarray:
+                  max_thickness: float = 0.3, *, stride: int = 2) -> np.ndarray:
     """Unit normals (K,3), camera frame, facing the camera, of the planar patches of a depth map.
 
     depth: (H,W) metres, 0 = invalid. The image is cut into ``patch`` x ``patch`` cells; a cell with
