@@ -79,7 +79,7 @@ def test_clean_points_known_answer():
 def test_voxel_counts_by_table_and_by_occupied_voxels_agree(grid, monkeypatch):
     """Points per voxel come from a table over the grid (up to TABLE_MAX_VOXELS) or, for a finer
     grid, from the occupied voxels only: the same points survive either way."""
-    import sufleca.geometry.cleaning as cleaning
+    from sufleca.geometry import cleaning
 
     rng = np.random.default_rng(3)
     X = np.concatenate([rng.normal(0, 0.05, (3000, 3)), rng.uniform(-0.5, 0.5, (300, 3))]) + [0, 0, 2.0]
