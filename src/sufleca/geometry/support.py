@@ -33,6 +33,7 @@ from ..errors import InputError
 from ..types import Camera, Transform9D
 from .camera import lift_pixels
 from .extent import box_bounds
+from .gravity import tilt_deg
 
 
 def _unit(name: str, v: np.ndarray) -> np.ndarray:
@@ -100,9 +101,9 @@ def rest_on_support(T: Transform9D, bounds: np.ndarray, up_cad: np.ndarray, up_c
     if abs(abs(ua[k]) - 1.0) > 1e-9:
         raise InputError(f"up_cad: must be one of the CAD axes, got {ua.tolist()}")
     up = _unit("up_cam", up_cam)
-    axis_cam = T.R[:, k] * np.sign(ua[k])  # the posed CAD up axis
-    if float(axis_cam @ up) < np.cos(np.deg2rad(max_tilt_deg)):
+    if tilt_deg(T, ua, up) > max_tilt_deg:
         return T
+    axis_cam = T.R[:, k] * np.sign(ua[k])  # the posed CAD up axis
     # bottom and top faces along the CAD's up axis, as CAD coordinates of axis k
     y_bottom, y_top = (b[0, k], b[1, k]) if ua[k] > 0 else (b[1, k], b[0, k])
     centre = (b[0] + b[1]) / 2
