@@ -4,11 +4,14 @@
     .venv/bin/python bench/bench_predict.py --data ../datasets/s25k_test
 
 The baseline is one worker, run in the same process first (render pools built once into a shared
-cache before any timed run, as a dataset run builds them once per CAD). Then 2 local worker
-processes and 2 actors on a local Ray instance (its start included) do the same frames. One worker
-uses both cores for its torch and software-GL threads, each of several workers one: so also one
-worker held to one thread (``workers_1_one_thread``, a spawned process, warmed up), the baseline of
-``speedup_vs_one_thread`` (how well the workers scale, apart from the threads). Start-up is
+cache before any timed run, as a dataset run builds them once per CAD); it plans each next frame in
+a second thread while it aligns the current one (``predict(plan_ahead=True)``, the default), and
+``workers_1_serial`` is the same worker doing one frame after the other (``plan_ahead=False``, the
+release before). Then 2 local worker processes and 2 actors on a local Ray instance (its start
+included) do the same frames. Each of several workers runs one torch and one software-GL thread
+and does not plan ahead: so also one worker held so (``workers_1_one_thread``, a spawned process,
+warmed up), the baseline of ``speedup_vs_one_thread`` (how well the workers scale, apart from the
+threads). Start-up is
 what a fresh process costs beyond the work itself: the wall time of a fresh ``sufleca predict
 --limit 1`` process (imports, model load, OpenGL context, the first calls' JIT and caches) minus the
 same one-frame ``predict`` call (its model load included) in this warm process, with the pools built (``startup_s``; the raw wall
@@ -53,7 +56,7 @@ def _one_thread_run(data: str, work: str, pools: str, queue) -> None:
     one_thread_per_worker()
     predict(data, Path(work) / "one_thread_warmup.csv", pool_cache=pools, progress=False, limit=1)
     t = time.perf_counter()
-    predict(data, Path(work) / "one_thread.csv", pool_cache=pools, progress=False)
+    predict(data, Path(work) / "one_thread.csv", pool_cache=pools, progress=False, plan_ahead=False)
     queue.put(time.perf_counter() - t)
 
 
@@ -82,11 +85,13 @@ def main() -> None:
     # build every CAD's pool once (offline work of a dataset run), untimed
     predict(args.data, work / "pools.csv", pool_cache=pools, progress=False)
     rows = {}
-    runs = [("workers_1", 1, None), ("workers_2", 2, None)] + ([] if args.no_ray else [("ray_local_2", 2, "")])
+    runs = [("workers_1", 1, None, True), ("workers_1_serial", 1, None, False), ("workers_2", 2, None, True)] \
+        + ([] if args.no_ray else [("ray_local_2", 2, "", True)])
     peak_mb = {"workers_1": None, "workers_2": None}
-    for name, workers, ray in runs:
+    for name, workers, ray, ahead in runs:
         t = time.perf_counter()
-        predict(args.data, work / f"{name}.csv", workers=workers, ray=ray, pool_cache=pools, progress=False)
+        predict(args.data, work / f"{name}.csv", workers=workers, ray=ray, pool_cache=pools, progress=False,
+                plan_ahead=ahead)
         dt = time.perf_counter() - t
         rows[name] = {"seconds": dt, "instances_per_s": n_det / dt}
         if name == "workers_1":
@@ -128,9 +133,9 @@ def main() -> None:
         "machine": f"{platform.machine()}, {platform.processor() or ''}".strip(", "),
         "command": "python bench/bench_predict.py --data ../datasets/s25k_test",
     }
-    print(f"{'run':12} {'seconds':>9} {'inst/s':>8} {'x':>6}")
+    print(f"{'run':20} {'seconds':>9} {'inst/s':>8} {'x':>6}")
     for k, v in rows.items():
-        print(f"{k:12} {v['seconds']:>9.1f} {v['instances_per_s']:>8.2f} {v['instances_per_s'] / base:>6.2f}")
+        print(f"{k:20} {v['seconds']:>9.1f} {v['instances_per_s']:>8.2f} {v['instances_per_s'] / base:>6.2f}")
     print(f"start-up {warm:.1f} s with the pools built, {cold:.1f} s without (a fresh process to its first frame, "
           f"{fresh:.1f} s, less that frame's {frame0:.1f} s in a warm process); "
           f"peak MB per worker {result['peak_mb_per_worker']}; pools rebuilt on rerun {rebuilt}; "

@@ -14,6 +14,7 @@ import pytest
 
 from sufleca.config import AlignerConfig
 from sufleca.data.procedural import make_object
+from sufleca.errors import InputError
 from sufleca.eval.errors import pose_errors
 from sufleca.geometry.transforms import compose
 from sufleca.models.random_features import RandomProjectionFeaturizer
@@ -107,6 +108,24 @@ def test_align_many_image_mode(scene, aligner_factory):
     al = aligner_factory(pool={"crop_margin": None})
     res = al.align_many(out.rgb, out.depth, cam, masks=[out.instance == 1, out.instance == 1], cads=[mesh, mesh])
     assert len(res) == 2 and all(r.status in ("ok", "too_few_matches", "ransac_failed") for r in res)
+
+
+def test_prepare_then_align_prepared_is_align_many(scene, aligner_factory):
+    mesh, cam, _, out = scene
+    al = aligner_factory()
+    masks = [out.instance == 1, np.zeros_like(out.instance, dtype=bool)]  # the second: too few points
+    whole = al.align_many(out.rgb, out.depth, cam, masks=masks, cads=[mesh, mesh])
+    prepared = al.prepare_many(out.rgb, out.depth, cam, masks=masks)
+    split = al.align_prepared(prepared, [mesh, mesh])
+    assert [r.status for r in split] == [r.status for r in whole] == ["ok", "insufficient_observation"]
+    np.testing.assert_array_equal(split[0].T_cam_from_cad.matrix(), whole[0].T_cam_from_cad.matrix())
+    assert split[0].fit_score == whole[0].fit_score
+    with pytest.raises(InputError, match="^align_prepared: this PreparedFrame was aligned already"):
+        al.align_prepared(prepared, [mesh, mesh])
+    with pytest.raises(InputError, match="^align_prepared: 2 prepared instances but 1 CADs"):
+        al.align_prepared(al.prepare_many(out.rgb, out.depth, cam, masks=masks), [mesh])
+    with pytest.raises(InputError, match="^detection_scores: 1 scores for 2 masks"):
+        al.prepare_many(out.rgb, out.depth, cam, masks=masks, detection_scores=[0.9])
 
 
 def test_verify_fits_the_best_views_and_keeps_the_best_agreement(scene, aligner_factory):

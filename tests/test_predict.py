@@ -5,14 +5,18 @@ tests/test_parallel.py.)
 """
 
 import csv
+import re
+import shutil
 import signal
 import subprocess
 import sys
+import threading
 
 import pytest
 
 from processes import alive, descendants, kill_tree, wait_until
 from sufleca.errors import InputError
+import sufleca.predict as predict_module
 from sufleca.predict import predict
 from sufleca.resume import RunFolder
 
@@ -68,6 +72,47 @@ def test_damaged_parts_are_redone_with_a_line_each(reference, tmp_path, capsys):
     for p, why in zip(parts, ("no end line", "empty file", "checksum mismatch", "not text")):
         assert f"predict: redoing {p.name}: {why}" in err
     assert _csv(out) == ref_rows
+
+
+def _recording_plans(monkeypatch):
+    """Record the thread each ``plan_frame`` call runs in (the frame's scene and name with it)."""
+    seen = []
+    real = predict_module.plan_frame
+
+    def plan(data, ref, aligner, retrieval=None):
+        seen.append(((ref.scene, ref.frame), threading.current_thread().name))
+        return real(data, ref, aligner, retrieval)
+
+    monkeypatch.setattr(predict_module, "plan_frame", plan)
+    return seen
+
+
+def test_planning_the_next_frame_ahead_gives_the_same_rows(reference, tmp_path, monkeypatch):
+    root, ref_rows, pools = reference
+    seen = _recording_plans(monkeypatch)
+    predict(root, tmp_path / "ahead.csv", model="random", pool_cache=pools, progress=False)
+    # the first frame is planned in the run's own thread, each next one in the planning thread
+    assert [t.startswith("sufleca-plan") for _, t in sorted(seen)] == [False, True, True, True]
+    seen.clear()
+    predict(root, tmp_path / "serial.csv", model="random", pool_cache=pools, progress=False, plan_ahead=False)
+    assert [t.startswith("sufleca-plan") for _, t in sorted(seen)] == [False] * 4
+    assert _csv(tmp_path / "ahead.csv") == _csv(tmp_path / "serial.csv") == ref_rows
+    assert not [t for t in threading.enumerate() if t.name.startswith("sufleca-plan")]  # the thread has ended
+
+
+@pytest.mark.parametrize("plan_ahead", [True, False])
+def test_a_frame_that_cannot_be_read_stops_the_run_alike_planned_ahead_or_not(reference, tmp_path, plan_ahead):
+    root, ref_rows, pools = reference
+    copy = tmp_path / "data"
+    shutil.copytree(root, copy)
+    scene_dirs = sorted((copy / "Images").iterdir())
+    bad = sorted((scene_dirs[0] / "color").glob("*.jpg"))[1]  # the second frame of the run
+    bad.write_bytes(b"not a jpeg")
+    out = tmp_path / "p.csv"
+    with pytest.raises(InputError, match=rf"^{re.escape(str(bad))}: cannot read image"):
+        predict(copy, out, model="random", pool_cache=pools, progress=False, plan_ahead=plan_ahead)
+    assert len(list((tmp_path / "p.csv.parts").glob("*.csv"))) == 1  # the first frame's part, no other
+    assert not [t for t in threading.enumerate() if t.name.startswith("sufleca-plan")]
 
 
 def test_a_second_run_on_the_same_out_is_refused(reference, tmp_path):

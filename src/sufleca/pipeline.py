@@ -173,6 +173,20 @@ class _ViewFit:
         return self.ransac.T if self.status == "ok" and self.ransac is not None else None
 
 
+@dataclasses.dataclass
+class PreparedFrame:
+    """One image's instances after the steps that need no CAD (``Aligner.prepare_many``), to be
+    aligned once by ``Aligner.align_prepared``. seen: per mask, its state (``_Instance``) or its
+    failure result (too few points); resized: the ``ResizeNote`` when the frame was scaled down;
+    fmap_ms: each instance's share of the whole-image featurisation (``pool.crop_margin`` None);
+    used: set once aligned."""
+
+    seen: list[_Instance | AlignmentResult]
+    resized: ResizeNote | None
+    fmap_ms: float
+    used: bool = False
+
+
 def candidate_score(result: AlignmentResult) -> float:
     """How well an aligned candidate CAD explains its observation (higher is better; -inf when it did
     not align): the render-and-compare total, else the point-agreement score, else the fit score."""
@@ -218,7 +232,9 @@ class Aligner:
 
     ``_fit_view`` runs steps 6-9 on one view, ``_verify_views`` those of the ranked views not fitted
     yet and then step 10; ``_coarse_to_fine`` orders step 10 over candidate CADs
-    (``verify.refine_candidates``); ``_result`` turns the instance's state and the kept fit into the
+    (``verify.refine_candidates``), ``_align_overlapped`` fits candidate CADs in a second thread
+    while this one verifies them (``overlap_candidates``, on by default); ``prepare_many`` and
+    ``align_prepared`` are ``align_many``'s halves without and with a CAD; ``_result`` turns the instance's state and the kept fit into the
     ``AlignmentResult`` (the only place its diagnostics are composed).
     """
 
@@ -236,6 +252,9 @@ class Aligner:
             root = Path(pool_cache) if pool_cache is not None else default_cache_dir()
             self.pools = PoolCache(root, self.model, self.config.pool)
         self._meshes: dict[str, Mesh] = {}
+        # align_candidates: fit the candidates in a second thread while this one verifies them
+        # (``_align_overlapped``; the same results either way, so not part of the config)
+        self.overlap_candidates = True
 
     @property
     def config_hash(self) -> str:
@@ -263,11 +282,27 @@ class Aligner:
         up direction in the camera frame when known (else, with ``verify.render.upright``, it is
         estimated once from the depth map). A frame of more than ``config.max_pixels`` pixels is
         aligned at a reduced resolution (``_within_budget``); the poses need no conversion.
+        The same as ``align_prepared(prepare_many(...), cads)``.
         """
         if len(masks) != len(cads):
             raise InputError(f"align_many: {len(masks)} masks but {len(cads)} CADs")
+        prepared = self.prepare_many(image, depth, camera, masks=masks, detection_scores=detection_scores,
+                                     up_cam=up_cam)
+        return self.align_prepared(prepared, cads)
+
+    def prepare_many(self, image: np.ndarray, depth: np.ndarray, camera: Camera, *,
+                     masks: Sequence[np.ndarray], detection_scores: Sequence[float] | None = None,
+                     up_cam: np.ndarray | None = None) -> PreparedFrame:
+        """The part of ``align_many`` that needs no CAD: each instance's steps 1, 3 and 4 and the
+        height of the surface under it (step 12), the up estimate and the resizing, once per image.
+
+        It renders nothing and changes no state of the Aligner, so it may run in another thread
+        while this Aligner aligns another frame (``predict`` prepares the next frame so); the
+        ``PreparedFrame`` it returns is aligned once, by ``align_prepared``."""
         (image, depth, masks, camera), resized = self._within_budget(image, depth, masks, camera)
         scores = list(detection_scores) if detection_scores is not None else [1.0] * len(masks)
+        if len(scores) != len(masks):
+            raise InputError(f"detection_scores: {len(scores)} scores for {len(masks)} masks")
         if up_cam is None and self._wants_up() and masks:
             up_cam = estimate_up(depth, camera)  # once per image: the scene's up, for the upright prior
         up_support = self._support_up(up_cam, depth, camera) if masks else None
@@ -281,13 +316,26 @@ class Aligner:
             with torch.no_grad():
                 fmap = self.model.feature_maps(observations[0].image, observations[0].depth, observations[0].camera)[0]
             fmap_ms = (time.perf_counter() - t0) * 1e3 / len(observations)
+        return PreparedFrame([self._observe(obs, fmap, up_support) for obs in observations], resized, fmap_ms)
+
+    def align_prepared(self, prepared: PreparedFrame, cads: Sequence[CadLike]) -> list[AlignmentResult]:
+        """Align one CAD per instance of a ``prepare_many`` result (in its masks' order): the rest
+        of ``align_many``. Each instance's times leave out the wait between the two calls."""
+        if prepared.used:
+            raise InputError("align_prepared: this PreparedFrame was aligned already (prepare the frame again)")
+        if len(cads) != len(prepared.seen):
+            raise InputError(f"align_prepared: {len(prepared.seen)} prepared instances but {len(cads)} CADs")
+        prepared.used = True
         results = []
-        for obs, cad in zip(observations, cads):
-            seen = self._observe(obs, fmap, up_support)
-            res = seen if isinstance(seen, AlignmentResult) else self._align_cad(seen, self._mesh(cad))
-            res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + fmap_ms
-            res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + fmap_ms
-            results.append(res if resized is None else dataclasses.replace(res, resized=resized))
+        for seen, cad in zip(prepared.seen, cads):
+            if isinstance(seen, AlignmentResult):
+                res = seen
+            else:
+                seen.timer.exclude()  # the time since it was prepared: other work, or a wait
+                res = self._align_cad(seen, self._mesh(cad))
+            res.timings_ms["featurize"] = res.timings_ms.get("featurize", 0.0) + prepared.fmap_ms
+            res.timings_ms["total"] = res.timings_ms.get("total", 0.0) + prepared.fmap_ms
+            results.append(res if prepared.resized is None else dataclasses.replace(res, resized=prepared.resized))
         return results
 
     def align_candidates(self, observation: Observation, cads: Sequence[CadLike]) -> tuple[list[AlignmentResult], int | None]:
@@ -321,6 +369,8 @@ class Aligner:
             seen.candidates = len(cads) > 1
             if render and 0 < vcfg.refine_candidates < len(cads):
                 results = self._coarse_to_fine(seen, [self._mesh(c) for c in cads], vcfg.refine_candidates)
+            elif render and len(cads) > 1 and self.overlap_candidates:
+                results = self._align_overlapped(seen, [self._mesh(c) for c in cads])
             else:
                 results = [self._align_cad(seen.fork(), self._mesh(c)) for c in cads]
         if resized is not None:
@@ -448,17 +498,70 @@ class Aligner:
     def _align_cad(self, inst: _Instance, mesh: Mesh, *, coarse: bool = False) -> AlignmentResult:
         """Steps 2, 0, 5, then 6-9 on the selected view (no verification) or on the ranked views and
         step 10, for one CAD (``coarse``: ``_verify_views`` coarse)."""
+        failure = self._load_cad(inst, mesh)
+        if failure is not None:
+            return failure
+        self._fit_ranked(inst, coarse=coarse)
+        return self._finish_cad(inst, coarse=coarse)
+
+    def _load_cad(self, inst: _Instance, mesh: Mesh) -> AlignmentResult | None:
+        """Steps 2 and 0 for one CAD (a pool not built yet is rendered here): None, or the failure
+        result of step 2."""
         inst.mesh = mesh
         failure = self._check_scale(inst)
         if failure is not None:
             return self._result(inst, status="scale_out_of_range", message=failure)
         inst.timer.lap("featurize")
         inst.pool, inst.pool_ms = self._get_pool(inst)
+        return None
+
+    def _fit_ranked(self, inst: _Instance, *, coarse: bool = False) -> None:
+        """Step 5, then steps 6-9 on the views it ranks (the selected one only without verification
+        or when ``coarse``). Renders nothing and touches only ``inst``, so candidates' fits may run
+        in another thread (``_align_overlapped``)."""
         inst.ranked = self._select_view(inst)
         inst.timer.lap("render_select")
+        views = inst.ranked[:1] if coarse or not self.config.verify.active else inst.ranked
+        for v in views:
+            if v not in inst.fits:
+                inst.fits[v] = self._fit_view(inst, v)
+
+    def _finish_cad(self, inst: _Instance, *, coarse: bool = False) -> AlignmentResult:
+        """The result of a CAD whose views are fitted (``_fit_ranked``): the selected view's fit
+        without verification, else step 10 (``_verify_views``)."""
         if not self.config.verify.active:
-            return self._result(inst, self._fit_view(inst, inst.ranked[0]))
+            return self._result(inst, inst.fits[inst.ranked[0]])
         return self._verify_views(inst, coarse=coarse)
+
+    def _align_overlapped(self, seen: _Instance, meshes: Sequence[Mesh]) -> list[AlignmentResult]:
+        """Every candidate CAD in full (``_align_cad``), with the candidates' view selection and
+        fits (``_fit_ranked``: no rendering) in a second thread, in order, while this thread
+        verifies the candidates already fitted (render-and-compare): the same results as one
+        candidate after the other, sooner on two cores. Each candidate's stage times are the wall
+        time of its own steps (they overlap the other candidates')."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        insts: list[_Instance] = []
+        results: list[AlignmentResult | None] = []
+        for m in meshes:  # steps 2 and 0 here: a pool not built yet renders
+            insts.append(seen.fork())
+            results.append(self._load_cad(insts[-1], m))
+
+        def fit(inst: _Instance) -> None:
+            inst.timer.exclude()  # the wait for its turn
+            self._fit_ranked(inst)
+
+        todo = [i for i, r in enumerate(results) if r is None]
+        ex = ThreadPoolExecutor(1, thread_name_prefix="sufleca-fit")
+        try:
+            fitted = {i: ex.submit(fit, insts[i]) for i in todo}
+            for i in todo:
+                fitted[i].result()
+                insts[i].timer.exclude()  # the wait for this thread
+                results[i] = self._finish_cad(insts[i])
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
+        return [r for r in results if r is not None]
 
     def _verify_views(self, inst: _Instance, *, coarse: bool = False) -> AlignmentResult:
         """Steps 6-9 on each ranked view not fitted yet and step 10 over their fits; ``coarse``: the

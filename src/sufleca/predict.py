@@ -80,18 +80,53 @@ class WorkerSpec:
 @dataclasses.dataclass
 class FrameWorker:
     """One worker's state (``parallel.run_tasks``): its ``Aligner``, retrieval (or None), dataset
-    and parts folder."""
+    and parts folder.
+
+    With ``order`` (the frames it will run, in that order: a run in this process), it plans the
+    next frame (``plan_frame``: reading it, lifting, sampling and featurising its instances) in a
+    second thread while it finishes the current one (matching, fitting, rendering), so both cores
+    work; the rows are the same either way. ``close`` ends that thread."""
 
     aligner: Any
     retrieval: Retrieval | None
     data: Any
     parts: Path
+    order: Sequence[int] | None = None
+    _next: dict[int, int] = dataclasses.field(default_factory=dict)
+    _pending: dict[int, Any] = dataclasses.field(default_factory=dict)
+    _executor: Any = None
+
+    def __post_init__(self) -> None:
+        if self.order is not None and len(self.order) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._next = dict(zip(self.order[:-1], self.order[1:]))
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="sufleca-plan")
+
+    def plan(self, index: int) -> FramePlan:
+        """Frame ``index``'s plan (the one made ahead, else made now), with the next frame's started."""
+        pending = self._pending.pop(index, None)
+        nxt = self._next.get(index)
+        if nxt is not None and self._executor is not None:
+            self._pending[nxt] = self._executor.submit(plan_frame, self.data, self.data.frames[nxt], self.aligner,
+                                                       self.retrieval)
+        if pending is not None:
+            return pending.result()  # an error of its planning is raised here, as without the thread
+        return plan_frame(self.data, self.data.frames[index], self.aligner, self.retrieval)
+
+    def close(self) -> None:
+        """Stop planning ahead: cancel what has not started, wait for what has."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+        self._pending.clear()
 
 
-def open_worker(spec: WorkerSpec, data: Any = None) -> FrameWorker:
+def open_worker(spec: WorkerSpec, data: Any = None, order: Sequence[int] | None = None) -> FrameWorker:
     """Load the model and make the worker's ``Aligner`` (once per worker); with ``spec.retrieve``
     also open the retrieval index. ``data``: the dataset already read (in this process; else it is
-    read here)."""
+    read here); ``order``: the frames this worker runs, in order, to plan each next one ahead
+    (``FrameWorker``)."""
     from .config import AlignerConfig
     from .parallel import in_worker, one_thread_per_worker
     from .pipeline import Aligner
@@ -106,7 +141,8 @@ def open_worker(spec: WorkerSpec, data: Any = None) -> FrameWorker:
 
         index, feat = open_index(spec.retrieve.index, aligner.model)
         retrieval = Retrieval(index, feat, int(spec.retrieve.k), bool(spec.retrieve.only_missing))
-    return FrameWorker(aligner, retrieval, data if data is not None else spec.data.open(), Path(spec.parts))
+    return FrameWorker(aligner, retrieval, data if data is not None else spec.data.open(), Path(spec.parts),
+                       order)
 
 
 @dataclasses.dataclass
@@ -130,47 +166,80 @@ def cad_ids(cad_id: str, category: str | None) -> tuple[str, str]:
     return category or "", cad_id
 
 
-def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = None) -> list[list[str]]:
-    """The CSV rows of one frame (``ScanNet25k``, its ``FrameRef``, an ``Aligner``): one per detection.
+@dataclasses.dataclass
+class FramePlan:
+    """One frame read and its detections sorted (``plan_frame``), ready for ``finish_frame``.
 
-    A detection whose class is not one of the benchmark's nine gets ``other_category`` (the authors
-    drop those), one whose mask is empty or whose CAD file is missing ``no_mask`` / ``cad_missing``,
-    every detection of a frame the authors skip (``SkippedFrame``: no mask file, non-finite pose)
-    that frame's status; all with empty pose columns. A failed alignment gets its status.
-    With ``retrieval``, a detection's CAD is the verified choice among the K best of the index
-    (``retrieval.verified.align_retrieved``, gated by the detection's class), for every detection or
-    only those whose CAD file is missing; the row names the chosen CAD.
-    """
+    skipped: the status of a frame the authors skip (``SkippedFrame``; then nothing else is set);
+    frame: the ``LoadedFrame``; fixed: detection index -> the status of a detection that is not
+    aligned (other class, empty mask, CAD file missing); to_retrieve: (detection, mask) of the
+    detections whose CAD is retrieved; dets, cads: the detections aligned with their own CAD files
+    and those files; prepared: their ``Aligner.prepare_many`` result (None when the aligner has no
+    such step: ``finish_frame`` then calls ``align_many``); masks: their masks, for that case."""
+
+    ref: Any
+    skipped: str | None = None
+    frame: Any = None
+    fixed: dict[int, str] = dataclasses.field(default_factory=dict)
+    to_retrieve: list[tuple[Any, Any]] = dataclasses.field(default_factory=list)
+    dets: list[Any] = dataclasses.field(default_factory=list)
+    cads: list[Path] = dataclasses.field(default_factory=list)
+    masks: list[Any] = dataclasses.field(default_factory=list)
+    prepared: Any = None
+
+
+def plan_frame(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = None) -> FramePlan:
+    """Read frame ``ref`` of ``data``, sort its detections (``frame_rows``) and run the aligner's
+    steps that need no CAD (``Aligner.prepare_many``) on those aligned with their own CAD. Renders
+    nothing, so it may run in a thread while another frame is finished (``FrameWorker``)."""
     from .data.dataset import CATID_TO_CLASS
     from .data.scannet25k import SkippedFrame
-    from .geometry.transforms import compose, quat_from_matrix
 
     try:
         frame = data.load(ref)
     except SkippedFrame as skip:
-        return [[ref.scene, ref.frame, str(d.index), d.catid, d.model_id] + [""] * 10
-                + [repr(d.object_score), "", "", "", skip.status] for d in ref.detections]
-    rows = []
-    masks, cads, dets, fixed = [], [], [], {}
-    retrieved: dict[int, RetrievedCad] = {}
+        return FramePlan(ref, skipped=skip.status)
+    plan = FramePlan(ref, frame=frame)
     for det in ref.detections:
         mask = frame.labels == det.index
         path = data.cad_path(det)
         if det.catid not in CATID_TO_CLASS:
-            fixed[det.index] = "other_category"
+            plan.fixed[det.index] = "other_category"
         elif not mask.any():
-            fixed[det.index] = "no_mask"
+            plan.fixed[det.index] = "no_mask"
         elif retrieval is not None and (not retrieval.only_missing or not path.is_file()):
-            retrieved[det.index] = _retrieve(retrieval, aligner, frame, mask, det)
+            plan.to_retrieve.append((det, mask))
         elif not path.is_file():
-            fixed[det.index] = "cad_missing"
+            plan.fixed[det.index] = "cad_missing"
         else:
-            masks.append(mask)
-            cads.append(path)  # the Aligner loads each CAD file once and keeps it
-            dets.append(det)
-    results = dict(zip([d.index for d in dets], aligner.align_many(
-        frame.image, frame.depth, frame.camera, masks=masks, cads=cads,
-        detection_scores=[d.object_score for d in dets]))) if dets else {}
+            plan.masks.append(mask)
+            plan.cads.append(path)  # the Aligner loads each CAD file once and keeps it
+            plan.dets.append(det)
+    if plan.dets and hasattr(aligner, "prepare_many"):
+        plan.prepared = aligner.prepare_many(frame.image, frame.depth, frame.camera, masks=plan.masks,
+                                             detection_scores=[d.object_score for d in plan.dets])
+    return plan
+
+
+def finish_frame(plan: FramePlan, aligner: Any, retrieval: Retrieval | None = None) -> list[list[str]]:
+    """The CSV rows of a planned frame (``frame_rows``): its alignments and retrievals done."""
+    from .geometry.transforms import compose, quat_from_matrix
+
+    ref, frame = plan.ref, plan.frame
+    if plan.skipped is not None:
+        return [[ref.scene, ref.frame, str(d.index), d.catid, d.model_id] + [""] * 10
+                + [repr(d.object_score), "", "", "", plan.skipped] for d in ref.detections]
+    fixed = dict(plan.fixed)
+    retrieved = {det.index: _retrieve(retrieval, aligner, frame, mask, det) for det, mask in plan.to_retrieve}
+    if plan.prepared is not None:
+        aligned = aligner.align_prepared(plan.prepared, plan.cads)
+    elif plan.dets:
+        aligned = aligner.align_many(frame.image, frame.depth, frame.camera, masks=plan.masks, cads=plan.cads,
+                                     detection_scores=[d.object_score for d in plan.dets])
+    else:
+        aligned = []
+    results = dict(zip([d.index for d in plan.dets], aligned))
+    rows = []
     for det in ref.detections:
         catid, model_id, res = det.catid, det.model_id, results.get(det.index)
         if det.index in retrieved:
@@ -186,6 +255,21 @@ def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
         rows.append(head + [repr(float(x)) for x in (*T.t, *quat_from_matrix(T.R), *T.s)]
                     + [repr(det.object_score), *verification_columns(res), res.status])
     return rows
+
+
+def frame_rows(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = None) -> list[list[str]]:
+    """The CSV rows of one frame (``ScanNet25k``, its ``FrameRef``, an ``Aligner``): one per detection.
+
+    A detection whose class is not one of the benchmark's nine gets ``other_category`` (the authors
+    drop those), one whose mask is empty or whose CAD file is missing ``no_mask`` / ``cad_missing``,
+    every detection of a frame the authors skip (``SkippedFrame``: no mask file, non-finite pose)
+    that frame's status; all with empty pose columns. A failed alignment gets its status.
+    With ``retrieval``, a detection's CAD is the verified choice among the K best of the index
+    (``retrieval.verified.align_retrieved``, gated by the detection's class), for every detection or
+    only those whose CAD file is missing; the row names the chosen CAD.
+    ``finish_frame(plan_frame(...))``: the two halves a worker overlaps (``FrameWorker``).
+    """
+    return finish_frame(plan_frame(data, ref, aligner, retrieval), aligner, retrieval)
 
 
 def verification_columns(result: Any) -> list[str]:
@@ -232,7 +316,7 @@ def run_frame(worker: FrameWorker, index: int) -> str:
     """Align frame ``index`` of the worker's dataset and write its part; returns the part's name
     (the ``parallel.run_tasks`` task of a run)."""
     ref = worker.data.frames[index]
-    rows = frame_rows(worker.data, ref, worker.aligner, worker.retrieval)
+    rows = finish_frame(worker.plan(index), worker.aligner, worker.retrieval)
     write_part(worker.parts / part_name(ref.scene, ref.frame), rows, len(ref.detections))
     return part_name(ref.scene, ref.frame)
 
@@ -280,7 +364,7 @@ def predict(root: str | Path, out: str | Path, *, depth: str = "finetuned", work
             device: str = "cpu", pool_cache: str | Path | None = None, config: dict[str, Any] | None = None,
             cad_root: str | Path | None = None, progress: bool = True, ray: str | None = None,
             val_scenes: bool = True, retrieve: str | Path | None = None, verify_top: int = DEFAULT_VERIFY_TOP,
-            retrieve_only_missing: bool = False, restart: bool = False) -> dict[str, Any]:
+            retrieve_only_missing: bool = False, restart: bool = False, plan_ahead: bool = True) -> dict[str, Any]:
     """Predict every detection of the frames of ``root`` (ScanNet25k layout) into the CSV ``out``.
 
     scenes: only these scenes; limit: only the first ``limit`` frames still to do (then stops
@@ -289,7 +373,9 @@ def predict(root: str | Path, out: str | Path, *, depth: str = "finetuned", work
     index whose verified top-``verify_top`` choice replaces each detection's CAD (with
     ``retrieve_only_missing``: only where the CAD file is missing; ``frame_rows``); workers: local processes, or with
     ``ray`` (a cluster address, ``""`` for a local instance) Ray actors (``sufleca.parallel``);
-    restart: discard the parts of an earlier run (needed when its settings differ).
+    restart: discard the parts of an earlier run (needed when its settings differ); plan_ahead: with
+    one worker in this process, read and prepare each next frame in a second thread while the
+    current one is aligned (``FrameWorker``; the same rows, faster on two or more cores).
     Returns counts: frames done before, done now, parts redone because they did not verify, rows
     written. See the module docstring for resume, verification, the lock and atomicity.
     """
@@ -315,7 +401,7 @@ def predict(root: str | Path, out: str | Path, *, depth: str = "finetuned", work
         if limit is not None:
             todo = todo[: max(0, int(limit))]
         _run_frames(spec, data, todo, workers=workers, ray=ray, n_total=len(refs), n_before=n_before,
-                    progress=progress)
+                    progress=progress, plan_ahead=plan_ahead)
         n_rows = _merge_parts(run, refs, out, verified)
     return {"frames": len(refs), "done_before": n_before, "done_now": len(todo), "redone": n_redo,
             "finished": n_rows is not None, "rows": n_rows or 0, "csv": str(out) if n_rows is not None else None}
@@ -353,9 +439,10 @@ def _frames_to_do(run: RunFolder, refs: list[tuple[int, Any]]
 
 
 def _run_frames(spec: WorkerSpec, data: Any, todo: list[int], *, workers: int, ray: str | None, n_total: int,
-                n_before: int, progress: bool) -> None:
+                n_before: int, progress: bool, plan_ahead: bool = True) -> None:
     """Run ``run_frame`` on every frame of ``todo`` (``parallel.run_tasks``); the first error stops
-    the run (``InputError``)."""
+    the run (``InputError``). One worker in this process plans each next frame ahead
+    (``plan_ahead``; ``FrameWorker``)."""
     from tqdm import tqdm
 
     from .parallel import run_tasks
@@ -363,8 +450,8 @@ def _run_frames(spec: WorkerSpec, data: Any, todo: list[int], *, workers: int, r
     here = workers == 1 and ray is None
     bar = tqdm(total=n_total, initial=n_before, desc="predict", unit="frame", disable=not progress)
     try:
-        for _, _, err in run_tasks(run_frame, todo, init=open_worker, init_args=(spec, data if here else None),
-                                   workers=workers, ray=ray):
+        init_args = (spec, data, todo if plan_ahead else None) if here else (spec, None)
+        for _, _, err in run_tasks(run_frame, todo, init=open_worker, init_args=init_args, workers=workers, ray=ray):
             if err is not None:
                 raise InputError(err)
             bar.update(1)

@@ -87,8 +87,9 @@ def test_verify_top_1_is_retrieval_then_alignment_of_the_top_cad(case, tmp_path)
 
 
 def test_candidate_times_are_each_their_own(case):
-    """Each candidate's total is the shared observation plus its own stages: the totals less the
-    shared part add up to the call's wall time, not to a running sum of the candidates before."""
+    """Each candidate's total is the shared observation plus its own stages: one candidate after
+    the other (``overlap_candidates`` off), the totals less the shared part add up to the call's
+    wall time, not to a running sum of the candidates before."""
     import time
 
     from sufleca.io import read_depth, read_image, read_mask
@@ -98,6 +99,7 @@ def test_candidate_times_are_each_their_own(case):
     cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
     obs = Observation(read_image(case / "rgb.png"), read_depth(case / "depth.png"), read_mask(case / "mask.png"), cam)
     aligner = Aligner(pool_cache=case / "pools")
+    aligner.overlap_candidates = False
     meshes = [case / "lib" / "cabinet" / f"s{s}.ply" for s in (TRUE, *OTHERS)]
     aligner.align_candidates(obs, meshes)  # pools built, caches warm
     t = time.perf_counter()
@@ -108,6 +110,43 @@ def test_candidate_times_are_each_their_own(case):
     assert all(o > 0 for o in own)
     assert shared + sum(own) <= wall + 1.0  # a running total would count the first candidate three times
     assert shared + sum(own) > 0.5 * wall
+
+
+def test_candidates_fitted_in_a_second_thread_give_the_same_results(case, monkeypatch):
+    """``overlap_candidates`` (the default): each candidate's view selection and fits run in a
+    second thread, in order, while this one verifies the candidates fitted before: every result
+    and the choice are those of one candidate after the other."""
+    import threading
+
+    from sufleca.io import read_depth, read_image, read_mask
+    from sufleca.pipeline import Aligner
+    from sufleca.types import Observation
+
+    cam = Camera(577.9, 577.9, 319.5, 239.5, 640, 480)
+    obs = Observation(read_image(case / "rgb.png"), read_depth(case / "depth.png"), read_mask(case / "mask.png"), cam)
+    meshes = [case / "lib" / "cabinet" / f"s{s}.ply" for s in (*OTHERS, TRUE)]
+    threads = []
+    real = Aligner._fit_ranked
+
+    def fit_ranked(self, inst, *, coarse=False):
+        threads.append(threading.current_thread().name)
+        return real(self, inst, coarse=coarse)
+
+    monkeypatch.setattr(Aligner, "_fit_ranked", fit_ranked)
+    runs = {}
+    for overlap in (True, False):
+        aligner = Aligner(pool_cache=case / "pools")
+        aligner.overlap_candidates = overlap
+        threads.clear()
+        runs[overlap] = aligner.align_candidates(obs, meshes)
+        assert [t.startswith("sufleca-fit") for t in threads] == [overlap] * len(meshes)
+    (ahead, chosen_ahead), (serial, chosen_serial) = runs[True], runs[False]
+    assert chosen_ahead == chosen_serial == len(meshes) - 1
+    assert [r.verification.to_dict() for r in ahead] == [r.verification.to_dict() for r in serial]
+    for a, b in zip(ahead, serial):
+        np.testing.assert_array_equal(a.T_cam_from_cad.matrix(), b.T_cam_from_cad.matrix())
+        assert a.fit_score == b.fit_score and a.view == b.view
+    assert not [t for t in threading.enumerate() if t.name.startswith("sufleca-fit")]
 
 
 def test_coarse_to_fine_verifies_only_the_best_candidates_in_full(case):

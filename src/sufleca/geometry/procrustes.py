@@ -45,7 +45,7 @@ DEFAULT_DEGENERACY_TOL = 1e-6
 # numba kernels (3x3 linear algebra without LAPACK calls, so that a batch costs ~1 µs / problem)
 # ---------------------------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _sym_eig3(a, lam, V):
     """Eigen-decomposition of the symmetric 3x3 ``a`` (overwritten) by cyclic Jacobi rotations.
 
@@ -106,7 +106,7 @@ def _sym_eig3(a, lam, V):
             j -= 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _sym_eigvals3_ratio(a):
     """Smallest over largest eigenvalue of the symmetric PSD 3x3 ``a`` (closed form, Smith 1961).
 
@@ -144,14 +144,14 @@ def _sym_eigvals3_ratio(a):
     return lmin / lmax
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _det3(a):
     return (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
             - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
             + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inv_transpose3(a, out):
     """``out = a⁻ᵀ`` (cofactor matrix / det); returns False when ``a`` is singular."""
     d = _det3(a)
@@ -169,7 +169,7 @@ def _inv_transpose3(a, out):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _polar_rotation(A, tol, R, G, lam, V, T):
     """Rotation of the polar decomposition of ``A`` (3,3), reflection fixed, into ``R``.
 
@@ -218,7 +218,7 @@ def _polar_rotation(A, tol, R, G, lam, V, T):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _aniso_batch_kernel(P, Q, W, idx, tol, R_out, s_out, t_out, valid_out):
     """Weighted linear 9D solver for B problems: points P, Q (N,3), weights W (N,), samples idx (B,m)
     -> R (B,3,3), s, t (B,3), valid (B,)."""
@@ -441,7 +441,7 @@ def fit_anisotropic(p: np.ndarray, q: np.ndarray, w: np.ndarray | None = None,
     return Transform9D(R[0], t[0], s[0])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _so3_exp_into(w0, w1, w2, E):
     """Rodrigues: axis-angle (w0, w1, w2) -> rotation written into E (3,3)."""
     th2 = w0 * w0 + w1 * w1 + w2 * w2
@@ -463,14 +463,14 @@ def _so3_exp_into(w0, w1, w2, E):
     E[2, 1] = a * w0 + b * w1 * w2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _col_dots(R, M, a):
     """a_k = R[:, k] · M[:, k]."""
     for k in range(3):
         a[k] = R[0, k] * M[0, k] + R[1, k] * M[1, k] + R[2, k] * M[2, k]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _reduced_gain(a, D, obs):
     """g(R) = Σ_k max(a_k, 0)² / D_k over the observable axes (the cost is c0 − g at optimal s)."""
     g = 0.0
@@ -480,7 +480,7 @@ def _reduced_gain(a, D, obs):
     return g
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _refit_kernel(M, D, obs, c0, R, s, max_iter, tol):
     """Minimise ``f(R, s) = c0 − 2 Σ_k s_k (Rᵀ M)_kk + Σ_k s_k² D_k`` over R ∈ SO(3), s > 0.
 

@@ -54,14 +54,14 @@ class CliqueResult:
         return int(self.nodes.shape[0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lowest_bit(word):
     """Index (int64) of the lowest set bit of a non-zero uint64 ``word``."""
     low = word & (~word + np.uint64(1))
     return _DEBRUIJN_TABLE[(low * _DEBRUIJN) >> np.uint64(58)]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _popcount(word):
     w = word - ((word >> np.uint64(1)) & np.uint64(0x5555555555555555))
     w = (w & np.uint64(0x3333333333333333)) + ((w >> np.uint64(2)) & np.uint64(0x3333333333333333))
@@ -69,7 +69,7 @@ def _popcount(word):
     return (w * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _colour(P, nbr, kmin, out_order, out_col):
     """Greedy colouring of the bitset ``P`` (W,) in vertex-index order.
 
@@ -106,7 +106,7 @@ def _colour(P, nbr, kmin, out_order, out_col):
     return cnt, k
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _greedy_clique(nbr, n):
     """A clique built greedily: repeatedly the candidate with most neighbours among candidates."""
     W = nbr.shape[1]
@@ -139,7 +139,7 @@ def _greedy_clique(nbr, n):
     return out[:size].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _branch_and_bound(nbr, n, budget):
     """MCQ over bitset adjacency ``nbr`` (n, W) uint64 (vertices already in search order).
 
@@ -213,7 +213,7 @@ def _branch_and_bound(nbr, n, budget):
     return best[:best_size].copy(), expansions, exact
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pack_permuted(adj, perm):
     """Bitsets (n, W) uint64 of the graph relabelled by ``perm``: bit b of row a = adj[perm[a], perm[b]]."""
     n = adj.shape[0]

@@ -53,7 +53,7 @@ def _as_pairs(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return point_pairs(q, p, "q", "p")
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _pair_sq_dists(q, p, i, j):
     """(‖q_i−q_j‖², ‖p_i−p_j‖²)."""
     a0 = q[i, 0] - q[j, 0]
@@ -65,7 +65,7 @@ def _pair_sq_dists(q, p, i, j):
     return a0 * a0 + a1 * a1 + a2 * a2, b0 * b0 + b1 * b1 + b2 * b2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pair_psi(q, p):
     """ψ_ij = ½ log(‖q_i−q_j‖² / ‖p_i−p_j‖²) (K,) over pairs i < j with both distances > 0."""
     n = q.shape[0]
@@ -80,7 +80,7 @@ def _pair_psi(q, p):
     return psi[:k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mode_centre(psi, n_bins):
     """Centre of the fullest of ``n_bins`` equal bins over [min ψ, max ψ] (K >= 1 values).
 
@@ -106,7 +106,7 @@ def _mode_centre(psi, n_bins):
     return lo + (best + 0.5) * ((hi - lo) / n_bins)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _graph_from(q, p, s2, beta):
     """(N,N) bool: |‖q_i−q_j‖² − s2 ‖p_i−p_j‖²| < beta s2 ‖p_i−p_j‖² for i != j."""
     n = q.shape[0]

@@ -118,7 +118,7 @@ def _check_positive_int(name: str, value: int) -> int:
 # compiled kernels
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _insert(vals, idx, r, v, j):
     """Insert (v, j) into the descending list vals[r], idx[r] (v > vals[r, -1] is known)."""
     p = vals.shape[1] - 1
@@ -130,7 +130,7 @@ def _insert(vals, idx, r, v, j):
     idx[r, p] = j
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _segment_max(S, a, j0, j1):
     """max(S[a, j0:j1]) (j1 > j0), with four independent running maxima."""
     m0 = S[a, j0]
@@ -150,7 +150,7 @@ def _segment_max(S, a, j0, j1):
     return max(max(m0, m1), max(m2, m3))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows, do_cols):
     """One pass over the block S (b, Ns) = similarities of rows row0..row0+b-1.
 
@@ -220,7 +220,7 @@ def _update_topk(S, row0, row_vals, row_idx, col_vals, col_idx, col_thr, do_rows
                 col_thr[j] = col_vals[j, kc - 1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mutual_pairs(row_vals, row_idx, col_idx):
     """Pairs (i, j, s) with j in row i's list and i in column j's list."""
     nr, kr = row_idx.shape
@@ -244,7 +244,7 @@ def _mutual_pairs(row_vals, row_idx, col_idx):
     return ti[:n].copy(), si[:n].copy(), sv[:n].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _greedy_one_to_one(ti, si, n_target, n_source):
     """Positions of the pairs accepted when visiting them in the given order, each index once."""
     used_t = np.zeros(n_target, dtype=np.bool_)

@@ -90,7 +90,7 @@ class RansacResult:
 # numba kernels
 # ---------------------------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _floyd(u, k, n, out, start):
     """k distinct indices from range(n) into out[start:start+k], uniform, from k uniforms u[0:k]."""
     for c, j in enumerate(range(n - k, n)):
@@ -103,7 +103,7 @@ def _floyd(u, k, n, out, start):
         out[start + c] = j if dup else r
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _sample_kernel(order, u, tprime, t0, n0, prosac, out):
     """Draw B minimal samples (B,m) of indices into the matches; returns the PROSAC state (t, n).
 
@@ -135,13 +135,13 @@ def _sample_kernel(order, u, tprime, t0, n0, prosac, out):
     return t, n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _magsac_gain(d2, sig2, c_trunc, rho_tau):
     rho = sig2 * (1.0 - math.exp(-0.5 * d2 / sig2)) - c_trunc * 0.5 * d2
     return 1.0 - rho / rho_tau
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _score_kernel(R, s, t, valid, P, Q, thr2, magsac, min_scale, max_scale, max_aspect,
                   score_out, ninl_out):
     """Score B hypotheses on all N matches. R (B,3,3), s, t (B,3), valid (B,), P, Q (N,3)."""

@@ -26,7 +26,7 @@ from ..types import Transform9D
 MAX_GRID_CELLS = 1 << 18  # a grid over more cells than this gets larger cells (still exact, only slower)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grid(Y, h):
     """A uniform grid of cell side >= ``h`` over points ``Y`` (M,3): its origin, cell side, cells per
     axis, and the points sorted by cell (``order``, with ``start[c]:start[c+1]`` those of cell c)."""
@@ -68,7 +68,7 @@ def _grid(Y, h):
     return lo, h, dims, start, order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nearest_all(x, Y):
     """The index of the nearest point of ``Y`` (M,3) to ``x`` (3,) (ties: the lower index)."""
     best, bj = np.inf, -1
@@ -79,7 +79,7 @@ def _nearest_all(x, Y):
     return bj
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pairing(Q, X, uncovered, free, radius):
     """``nearest_pairs`` (below) in one pass over the pairs within ``radius``: each observed point is
     looked up in a grid over ``Q`` and every posed point it meets there updates its own nearest
@@ -148,7 +148,7 @@ def nearest_pairs(Q: np.ndarray, X: np.ndarray, uncovered: np.ndarray, free: np.
     return _pairing(Q, X, unc, fr, float(radius))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _accumulate(A, g, J, WJ, p, q, n, a, b, R, s, t):
     """Add one pair's ``J_iᵀ W_i J_i`` to the upper triangle of ``A`` (9,9) and ``−J_iᵀ W_i r_i`` to
     ``g`` (9,): CAD point ``p``, target ``q``, normal ``n`` (3,), ``W_i = a n nᵀ + b I``; ``J``, ``WJ``
@@ -173,7 +173,7 @@ def _accumulate(A, g, J, WJ, p, q, n, a, b, R, s, t):
         g[c] -= WJ[0, c] * r0 + WJ[1, c] * r1 + WJ[2, c] * r2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scratch():
     """Zeroed normal equations (9,9), (9,) and the per-pair scratch ``J`` (with its −I block), ``WJ``."""
     A = np.zeros((9, 9))
@@ -184,7 +184,7 @@ def _scratch():
     return A, g, J, np.zeros((3, 9))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _symmetrise(A):
     """Copy the upper triangle of ``A`` (9,9) into the lower."""
     for c in range(9):
@@ -192,7 +192,7 @@ def _symmetrise(A):
             A[c, d] = A[d, c]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _system(P, N, free, Q_free, X, uncovered, R, s, t, R_since, radius, sil_w, reg):
     """The normal equations of the pairs at (R, s, t) and their number (``icp_round``)."""
     K = P.shape[0]
@@ -220,7 +220,7 @@ def _system(P, N, free, Q_free, X, uncovered, R, s, t, R_since, radius, sil_w, r
     return A, g, n_pairs
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rotation_step(R, w):
     """``exp([w]_×) R`` (Rodrigues, as ``geometry.transforms.rotation_about_axis``)."""
     theta = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
@@ -233,7 +233,7 @@ def _rotation_step(R, w):
     return dR @ R
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _icp_round_kernel(P, N, free, Q_free, X, uncovered, R, s, t, R_render, radius, sil_w, reg, steps, min_pairs):
     R, s, t = R.copy(), s.copy(), t.copy()
     moved = 0
