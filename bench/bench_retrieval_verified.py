@@ -16,8 +16,11 @@ verified among the first K (K = 1 is image-only retrieval: the top CAD). Reporte
 median_ms, true_cad_in_top_k}}, ``gt_cad`` {inst_acc}; top1_same_category: the chosen CAD is the instance's own CAD;
 true_cad_in_top_k: the instance's own CAD is among the K candidates (what a perfect
 choice would reach); inst_acc: alignment accuracy (%, 20 cm / 20 deg / 20 %, symmetry-aware) of the chosen CAD's pose
-against the annotation; median_ms: retrieval + alignment of K candidates per instance, render pools
-excluded (built once per CAD, offline). Prints a table, writes bench/results/retrieval_verified.json
+against the annotation; median_ms (at the largest K only): wall time of retrieval + alignment of the
+K candidates per instance, render pools built beforehand (once per CAD, offline), with
+``median_ms_serial`` the same call with ``Aligner.overlap_candidates`` off (the baseline: one
+candidate after the other, the same results; the default fits each next candidate in a second
+thread while it verifies the current one) and ``ratio_to_serial``. Prints a table, writes bench/results/retrieval_verified.json
 (one entry per split name; an existing file's other splits are kept).
 
 ``--exclude-true-cad`` (what a user whose library lacks the object's own CAD gets; issue #27)::
@@ -169,6 +172,8 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
     index = build_index(sources, feat, out=work / f"{name}.idx", progress=True)
     build_s = time.perf_counter() - t0
     aligner = Aligner(model=base, pool_cache=work / "pools")
+    serial = Aligner(model=base, pool_cache=aligner.pools)
+    serial.overlap_candidates = False
     kmax = max(ks)
     rows = []
     n = min(frames, len(ds))
@@ -183,24 +188,28 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
             hits = retrieve(frame.rgb, mask, index, featurizer=feat, category=o.category, top=kmax)
             t_ret = (time.perf_counter() - t) * 1e3
             meshes = [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix()) for h in hits]
+            for m in meshes:  # render pools are offline work (built once per CAD): not timed
+                aligner.pool_for(m)
+            t = time.perf_counter()
             results, _ = aligner.align_candidates(obs, meshes)
+            wall = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()  # the baseline: one candidate after the other (the same results)
+            serial.align_candidates(obs, meshes)
+            wall_serial = (time.perf_counter() - t) * 1e3
             gt_res = aligner.align(obs, ds.load_mesh(o.mesh_file))
             excluded = None
             if exclude:
                 excluded = excluded_candidates(frame, mask, obs, o, index=index, feat=feat, aligner=aligner, ds=ds,
                                                root=root, kmax=kmax,
                                                known={h.cad_id: r for h, r in zip(hits, results)})
-            totals = [r.timings_ms.get("total", 0.0) for r in results]
-            # every candidate's total includes the shared lifting + featurisation once
-            shared = results[0].timings_ms.get("featurize", 0.0) if results else 0.0
-            own = [max(tt - shared, 0.0) for tt in totals]
             rows.append({"terms": [verify_terms(r) for r in results],
                          "ret_scores": [h.score for h in hits], "fit": [r.fit_score for r in results],
                          "gt": o.T_cam_from_cad, "sym": o.symmetry, "cad": Path(o.mesh_file).stem,
                          "cands": [h.cad_id for h in hits], "scores": [candidate_score(r) for r in results],
                          "poses": [r.T_cam_from_cad if r.ok else None for r in results],
                          "gt_pose": gt_res.T_cam_from_cad if gt_res.ok else None,
-                         "t_ret": t_ret, "shared": shared, "own": own,
+                         "t_ret": t_ret, "wall": wall,
+                         "wall_serial": wall_serial,
                          **({"excluded": excluded, "category": o.category} if exclude else {})})
     acc = AccuracyConfig()
 
@@ -210,17 +219,22 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
 
     out = {"verified": {}}
     for k in ks:
-        chosen, poses, ms = [], [], []
+        chosen, poses = [], []
         for r in rows:
             sc = r["scores"][:k]
             j = int(np.argmax(sc)) if sc and np.isfinite(max(sc)) else 0
             chosen.append(bool(r["cands"]) and r["cands"][j] == r["cad"])
             poses.append(r["poses"][j] if r["poses"] else None)
-            ms.append(r["t_ret"] + r["shared"] + sum(r["own"][:k]))
         entry = {"top1_same_category": round(float(np.mean(chosen)), 4), "inst_acc": accuracy(poses),
-                 "median_ms": round(statistics.median(ms), 1),
+                 "median_ms": None,
                  # the true CAD among the K candidates: what a perfect choice among them would reach
                  "true_cad_in_top_k": round(float(np.mean([r["cad"] in r["cands"][:k] for r in rows])), 4)}
+        if k == kmax:  # wall times of the calls, measured at the largest K only (module doc)
+            walls = [r["t_ret"] + r["wall"] for r in rows]
+            serials = [r["t_ret"] + r["wall_serial"] for r in rows]
+            entry.update(median_ms=round(statistics.median(walls), 1),
+                         median_ms_serial=round(statistics.median(serials), 1),
+                         ratio_to_serial=round(statistics.median(walls) / statistics.median(serials), 3))
         out["verified"][str(k)] = entry
         if k == 1:
             out["image_only"] = {"top1_same_category": entry["top1_same_category"], "inst_acc": entry["inst_acc"]}
@@ -270,12 +284,14 @@ def main() -> None:
             print(f"\n{name}: {res['n_instances']} instances, {res['n_cads']} CADs (chance top-1 among the "
                   f"category {res['chance_top1']:.3f}); true CAD: inst_acc {res['gt_cad']['inst_acc']:.1f} %")
             print(f"{'K':>3} {'top1 same cat':>14} {'true CAD in K':>14} {'inst_acc %':>11} {'x image-only':>13} "
-                  f"{'median ms':>10}")
+                  f"{'median ms':>10} {'serial ms':>10} {'x serial':>9}")
             base = res["image_only"]["top1_same_category"]
             for k, e in res["verified"].items():
                 ratio = e["top1_same_category"] / base if base else float("nan")
+                ms = "" if e["median_ms"] is None else f"{e['median_ms']:>10.0f} {e['median_ms_serial']:>10.0f} " \
+                    f"{e['ratio_to_serial']:>9.2f}"
                 print(f"{k:>3} {e['top1_same_category']:>14.3f} {e['true_cad_in_top_k']:>14.3f} {e['inst_acc']:>11.1f} "
-                      f"{ratio:>13.2f} {e['median_ms']:>10.0f}")
+                      f"{ratio:>13.2f} {ms}")
             if args.exclude_true_cad:
                 x = res["true_cad_excluded"]
                 print(f"true CAD left out of the library: {'K':>3} {'inst_acc %':>11} {'no category %':>14} "

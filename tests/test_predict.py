@@ -14,9 +14,9 @@ import threading
 
 import pytest
 
+import sufleca.predict as predict_module
 from processes import alive, descendants, kill_tree, wait_until
 from sufleca.errors import InputError
-import sufleca.predict as predict_module
 from sufleca.predict import predict
 from sufleca.resume import RunFolder
 
@@ -102,7 +102,7 @@ def test_planning_the_next_frame_ahead_gives_the_same_rows(reference, tmp_path, 
 
 @pytest.mark.parametrize("plan_ahead", [True, False])
 def test_a_frame_that_cannot_be_read_stops_the_run_alike_planned_ahead_or_not(reference, tmp_path, plan_ahead):
-    root, ref_rows, pools = reference
+    root, _, pools = reference
     copy = tmp_path / "data"
     shutil.copytree(root, copy)
     scene_dirs = sorted((copy / "Images").iterdir())
