@@ -20,7 +20,7 @@ against the annotation; median_ms (at the largest K only): wall time of retrieva
 K candidates per instance, render pools built beforehand (once per CAD, offline), with
 ``median_ms_serial`` the same call with ``Aligner.overlap_candidates`` off (the baseline: one
 candidate after the other, the same results; the default fits each next candidate in a second
-thread while it verifies the current one) and ``ratio_to_serial``. Prints a table, writes bench/results/retrieval_verified.json
+thread while it verifies the current one; the two alternate which runs first) and ``ratio_to_serial``. Prints a table, writes bench/results/retrieval_verified.json
 (one entry per split name; an existing file's other splits are kept).
 
 ``--exclude-true-cad`` (what a user whose library lacks the object's own CAD gets; issue #27)::
@@ -190,12 +190,16 @@ def run_split(name: str, root: Path, ks: list[int], frames: int, work: Path, dum
             meshes = [ds.load_mesh(Path(h.mesh_path).relative_to(root).as_posix()) for h in hits]
             for m in meshes:  # render pools are offline work (built once per CAD): not timed
                 aligner.pool_for(m)
-            t = time.perf_counter()
-            results, _ = aligner.align_candidates(obs, meshes)
-            wall = (time.perf_counter() - t) * 1e3
-            t = time.perf_counter()  # the baseline: one candidate after the other (the same results)
-            serial.align_candidates(obs, meshes)
-            wall_serial = (time.perf_counter() - t) * 1e3
+            # the baseline: one candidate after the other (the same results); which runs first
+            # alternates from one instance to the next
+            walls = {}
+            for which in (("overlap", "serial") if len(rows) % 2 == 0 else ("serial", "overlap")):
+                t = time.perf_counter()
+                got = (aligner if which == "overlap" else serial).align_candidates(obs, meshes)
+                walls[which] = (time.perf_counter() - t) * 1e3
+                if which == "overlap":
+                    results = got[0]
+            wall, wall_serial = walls["overlap"], walls["serial"]
             gt_res = aligner.align(obs, ds.load_mesh(o.mesh_file))
             excluded = None
             if exclude:

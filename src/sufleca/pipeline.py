@@ -561,7 +561,9 @@ class Aligner:
                 results[i] = self._finish_cad(insts[i])
         finally:
             ex.shutdown(wait=True, cancel_futures=True)
-        return [r for r in results if r is not None]
+        done = [r for r in results if r is not None]
+        assert len(done) == len(meshes)  # every candidate has its result: a failure or its verification
+        return done
 
     def _verify_views(self, inst: _Instance, *, coarse: bool = False) -> AlignmentResult:
         """Steps 6-9 on each ranked view not fitted yet and step 10 over their fits; ``coarse``: the
