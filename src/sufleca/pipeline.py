@@ -521,7 +521,10 @@ class Aligner:
         in another thread (``_align_overlapped``)."""
         inst.ranked = self._select_view(inst)
         inst.timer.lap("render_select")
-        views = inst.ranked[:1] if coarse or not self.config.verify.active else inst.ranked
+        self._fit_views(inst, inst.ranked[:1] if coarse or not self.config.verify.active else inst.ranked)
+
+    def _fit_views(self, inst: _Instance, views: Sequence[int]) -> None:
+        """Steps 6-9 on each of ``views`` not fitted yet (``inst.fits``)."""
         for v in views:
             if v not in inst.fits:
                 inst.fits[v] = self._fit_view(inst, v)
@@ -569,9 +572,7 @@ class Aligner:
         """Steps 6-9 on each ranked view not fitted yet and step 10 over their fits; ``coarse``: the
         selected view only, and render-and-compare without refinement."""
         views = inst.ranked[:1] if coarse else inst.ranked
-        for v in views:
-            if v not in inst.fits:
-                inst.fits[v] = self._fit_view(inst, v)
+        self._fit_views(inst, views)
         return self._verify(inst, [inst.fits[v] for v in views], coarse=coarse)
 
     def _check_scale(self, inst: _Instance) -> str | None:

@@ -174,8 +174,7 @@ class FramePlan:
     frame: the ``LoadedFrame``; fixed: detection index -> the status of a detection that is not
     aligned (other class, empty mask, CAD file missing); to_retrieve: (detection, mask) of the
     detections whose CAD is retrieved; dets, cads: the detections aligned with their own CAD files
-    and those files; prepared: their ``Aligner.prepare_many`` result (None when the aligner has no
-    such step: ``finish_frame`` then calls ``align_many``); masks: their masks, for that case."""
+    and those files; prepared: their ``Aligner.prepare_many`` result (None when there are none)."""
 
     ref: Any
     skipped: str | None = None
@@ -184,7 +183,6 @@ class FramePlan:
     to_retrieve: list[tuple[Any, Any]] = dataclasses.field(default_factory=list)
     dets: list[Any] = dataclasses.field(default_factory=list)
     cads: list[Path] = dataclasses.field(default_factory=list)
-    masks: list[Any] = dataclasses.field(default_factory=list)
     prepared: Any = None
 
 
@@ -200,6 +198,7 @@ def plan_frame(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
     except SkippedFrame as skip:
         return FramePlan(ref, skipped=skip.status)
     plan = FramePlan(ref, frame=frame)
+    masks = []
     for det in ref.detections:
         mask = frame.labels == det.index
         path = data.cad_path(det)
@@ -212,11 +211,11 @@ def plan_frame(data: Any, ref: Any, aligner: Any, retrieval: Retrieval | None = 
         elif not path.is_file():
             plan.fixed[det.index] = "cad_missing"
         else:
-            plan.masks.append(mask)
+            masks.append(mask)
             plan.cads.append(path)  # the Aligner loads each CAD file once and keeps it
             plan.dets.append(det)
-    if plan.dets and hasattr(aligner, "prepare_many"):
-        plan.prepared = aligner.prepare_many(frame.image, frame.depth, frame.camera, masks=plan.masks,
+    if plan.dets:
+        plan.prepared = aligner.prepare_many(frame.image, frame.depth, frame.camera, masks=masks,
                                              detection_scores=[d.object_score for d in plan.dets])
     return plan
 
@@ -231,13 +230,7 @@ def finish_frame(plan: FramePlan, aligner: Any, retrieval: Retrieval | None = No
                 + [repr(d.object_score), "", "", "", plan.skipped] for d in ref.detections]
     fixed = dict(plan.fixed)
     retrieved = {det.index: _retrieve(retrieval, aligner, frame, mask, det) for det, mask in plan.to_retrieve}
-    if plan.prepared is not None:
-        aligned = aligner.align_prepared(plan.prepared, plan.cads)
-    elif plan.dets:
-        aligned = aligner.align_many(frame.image, frame.depth, frame.camera, masks=plan.masks, cads=plan.cads,
-                                     detection_scores=[d.object_score for d in plan.dets])
-    else:
-        aligned = []
+    aligned = aligner.align_prepared(plan.prepared, plan.cads) if plan.prepared is not None else []
     results = dict(zip([d.index for d in plan.dets], aligned))
     rows = []
     for det in ref.detections:

@@ -42,7 +42,19 @@ def test_export_reads_back(export):
     assert ScanNet25k(root).depth_folder == "finetuned_depth"
 
 
-class _OracleAligner:
+class _AlignManyOnly:
+    """A stand-in aligner defined by its ``align_many``: ``prepare_many`` keeps the arguments and
+    ``align_prepared`` passes them on (``predict`` calls the two halves)."""
+
+    def prepare_many(self, image, depth, camera, *, masks, detection_scores):
+        return image, depth, camera, masks, detection_scores
+
+    def align_prepared(self, prepared, cads):
+        image, depth, camera, masks, scores = prepared
+        return self.align_many(image, depth, camera, masks=masks, cads=cads, detection_scores=scores)
+
+
+class _OracleAligner(_AlignManyOnly):
     """Returns the true camera-frame pose of each mask (from the source frames); the objects whose
     mesh file is in ``wrong`` come 2 m off along the camera's x axis."""
 
@@ -64,7 +76,7 @@ class _OracleAligner:
         return out
 
 
-class _FailingAligner:
+class _FailingAligner(_AlignManyOnly):
     def align_many(self, image, depth, camera, *, masks, cads, detection_scores):
         return [AlignmentResult("ransac_failed", message="forced") for _ in masks]
 
